@@ -1,0 +1,41 @@
+# User entry points. Every target installs the project first (into .venv) if needed.
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export XDG_RUNTIME_DIR ?= /tmp
+
+EPISODES ?= 50
+SEED ?= 0
+
+.PHONY: install demo test lint bench drive clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip -q
+	$(PY) -m pip install -e ".[dev]"
+	touch $(STAMP)
+
+## The main job on the embedded default simulator: both scenarios driven by the expert.
+demo: install
+	$(PY) -m scenarios.drive --scenario=overtake --driver=expert --episodes=$(EPISODES) --seed=$(SEED)
+	$(PY) -m scenarios.drive --scenario=left_turn --driver=expert --episodes=$(EPISODES) --seed=$(SEED)
+
+## One scenario, one driver: make drive SCENARIO=left_turn DRIVER=zero EPISODES=50
+drive: install
+	$(PY) -m scenarios.drive --scenario=$(SCENARIO) --driver=$(DRIVER) --episodes=$(EPISODES) --seed=$(SEED)
+
+lint: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+test: lint
+	$(VENV)/bin/pytest
+
+bench: install
+	$(PY) -m evaluation.bench
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

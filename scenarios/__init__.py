@@ -1,0 +1,18 @@
+"""The paper's two driving scenarios on highway-env, registered as gymnasium environments.
+
+``import scenarios`` registers ``pta/Overtake-v0`` and ``pta/LeftTurn-v0``.
+"""
+
+from gymnasium.envs.registration import register, registry
+
+from scenarios.state import FrameStacker, policy_state, to_grayscale
+
+ENV_IDS = {"overtake": "pta/Overtake-v0", "left_turn": "pta/LeftTurn-v0"}
+"""Scenario short names (command line, datasets) -> gymnasium ids."""
+
+if ENV_IDS["overtake"] not in registry:
+    register(id=ENV_IDS["overtake"], entry_point="scenarios.overtake:OvertakeEnv")
+if ENV_IDS["left_turn"] not in registry:
+    register(id=ENV_IDS["left_turn"], entry_point="scenarios.left_turn:LeftTurnEnv")
+
+__all__ = ["ENV_IDS", "FrameStacker", "policy_state", "to_grayscale"]

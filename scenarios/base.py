@@ -1,0 +1,354 @@
+"""What both scenarios share: the observation, the action checks, the reward terms and ``info``.
+
+A scenario subclasses :class:`DrivingScenario` and provides the road, the traffic, the ego and
+its route geometry (``_create_scene``, ``_route_progress``, ``_outcome_flags``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium import spaces
+from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.envs.common.action import ActionType
+from highway_env.envs.common.graphics import EnvViewer
+from highway_env.envs.common.observation import ObservationType
+
+from scenarios.config import REWARD_TERMS, CameraConfig, RewardConfig
+from scenarios.geometry import NO_CONFLICT_TTC, time_to_collision
+
+STATE_FIELDS = (
+    "speed",
+    "heading_error",
+    "lateral_offset",
+    "longitudinal_acceleration",
+    "lateral_acceleration",
+    "last_action",
+    "distance",
+    "ttc",
+)
+"""Fields of ``observation["state"]`` (float32), in order:
+
+- ``speed`` [m/s] of the ego;
+- ``heading_error`` [rad], ego heading minus the route's heading at its position;
+- ``lateral_offset`` [m] from the centre of the lane the ego is in (positive = right);
+- ``longitudinal_acceleration`` / ``lateral_acceleration`` [m/s^2] over the last policy step;
+- ``last_action``, the executed command in [-1, 1] (steering or pedal), 0 at reset;
+- ``distance`` [m] travelled along the route (the paper's survival distance);
+- ``ttc`` [s], time to collision with the most critical road user (10 = none).
+"""
+
+
+@dataclass
+class Outcome:
+    """How the episode stands after a step; at most one terminal flag is set."""
+
+    success: bool = False
+    collision: bool = False
+    route_off: bool = False
+    wrong_destination: bool = False
+
+    @property
+    def terminal(self) -> bool:
+        return self.success or self.collision or self.route_off or self.wrong_destination
+
+
+class EgoCommand(ActionType):
+    """The one continuous command of the scenario, in [-1, 1], forwarded to the ego vehicle."""
+
+    def __init__(self, env: DrivingScenario, ego_class: type, **kwargs) -> None:
+        super().__init__(env)
+        self.ego_class = ego_class
+
+    def space(self) -> spaces.Box:
+        return spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+
+    @property
+    def vehicle_class(self) -> type:
+        return self.ego_class
+
+    def act(self, action: np.ndarray) -> None:
+        self.controlled_vehicle.command(float(action[0]))
+
+
+class CameraObservation(ObservationType):
+    """``{"image": (H, W, 3) uint8 RGB frame, "state": float32 ego kinematics}``."""
+
+    def __init__(self, env: DrivingScenario, **kwargs) -> None:
+        super().__init__(env)
+        self.camera: CameraConfig = env.camera
+
+    def space(self) -> spaces.Dict:
+        return spaces.Dict(
+            {
+                "image": spaces.Box(
+                    0, 255, shape=(self.camera.height, self.camera.width, 3), dtype=np.uint8
+                ),
+                "state": spaces.Box(-np.inf, np.inf, shape=(len(STATE_FIELDS),), dtype=np.float32),
+            }
+        )
+
+    def observe(self) -> dict[str, np.ndarray]:
+        return {"image": self.env.camera_image(), "state": self.env.ego_state()}
+
+
+class DrivingScenario(AbstractEnv):
+    """Base of the paper's scenarios on highway-env: one continuous command, camera + state."""
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 5}
+    SCENARIO = ""
+    """Short name used on the command line and in datasets (``overtake``, ``left_turn``)."""
+    TASK = ""
+    """Natural-language instruction of the scenario (the LeRobot task string)."""
+    ACTION_NAME = ""
+    """What the one action dimension commands (``steering`` or ``pedal``)."""
+    camera = CameraConfig()
+
+    def __init__(
+        self,
+        density: float = 1.0,
+        blind_spot: bool = False,
+        reward: RewardConfig | None = None,
+        config: dict | None = None,
+        render_mode: str | None = None,
+        **unknown,
+    ) -> None:
+        if unknown:
+            raise TypeError(
+                f"{type(self).__name__} got unknown option(s) {sorted(unknown)}; "
+                "valid options are density, blind_spot, reward, config, render_mode"
+            )
+        if not isinstance(density, int | float) or not 0.0 < float(density) <= 2.0:
+            raise ValueError(f"density must be a number in (0, 2], got {density!r}")
+        if not isinstance(blind_spot, bool):
+            raise TypeError(f"blind_spot must be True or False, got {blind_spot!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
+            )
+        self.density = float(density)
+        self.blind_spot = blind_spot
+        self.reward_config = reward or RewardConfig()
+        self._camera_viewer: EnvViewer | None = None
+        self._last_action = 0.0
+        self._previous_kinematics: tuple[float, float] | None = None
+        self._accelerations = (0.0, 0.0)
+        self._distance = 0.0
+        self._ttc = (NO_CONFLICT_TTC, -1)
+        super().__init__(config=config, render_mode=render_mode)
+
+    # --- highway-env hooks --------------------------------------------------------------------
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(
+            {
+                "simulation_frequency": 15,
+                "policy_frequency": 5,
+                "screen_width": cls.camera.width * 8,
+                "screen_height": cls.camera.height * 8,
+                "scaling": cls.camera.scaling * 8,
+                "centering_position": list(cls.camera.centering),
+                "duration": 15.0,
+            }
+        )
+        return config
+
+    def define_spaces(self) -> None:
+        self.observation_type = CameraObservation(self)
+        self.action_type = EgoCommand(self, self.ego_class())
+        self.observation_space = self.observation_type.space()
+        self.action_space = self.action_type.space()
+
+    def ego_class(self) -> type:
+        raise NotImplementedError
+
+    def _reset(self) -> None:
+        self._last_action = 0.0
+        self._accelerations = (0.0, 0.0)
+        self._distance = 0.0
+        self._create_scene()
+        self._previous_kinematics = (self.vehicle.speed, self.vehicle.heading)
+        self._distance = self._route_progress()
+        self._ttc = self._time_to_collision()
+        self._outcome = Outcome()
+        self._terms = dict.fromkeys(REWARD_TERMS, 0.0)
+
+    def _create_scene(self) -> None:
+        raise NotImplementedError
+
+    # --- the step -----------------------------------------------------------------------------
+    def step(self, action):
+        command = self.check_action(action)
+        self._last_action = float(command[0])
+        self.time += 1 / self.config["policy_frequency"]
+        self._simulate(command)
+        self._after_simulation()
+        self._update_kinematics()
+        self._distance = max(self._distance, self._route_progress())
+        self._ttc = self._time_to_collision()
+        self._outcome = self._outcome_flags()
+        self._terms = self._reward_terms(self._outcome)
+        reward = float(sum(self._terms.values()))
+        terminated = self._outcome.terminal
+        truncated = not terminated and self.time >= self.config["duration"] - 1e-9
+        obs = self.observation_type.observe()
+        info = self._info(obs, command)
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward, terminated, truncated, info
+
+    def check_action(self, action) -> np.ndarray:
+        """The action as a float32 ``(1,)`` array clipped to [-1, 1]; bad actions raise."""
+        try:
+            command = np.asarray(action, dtype=np.float32)
+        except (TypeError, ValueError) as error:
+            raise TypeError(
+                f"{self.SCENARIO}: the action must be a number or a (1,) array, got {action!r}"
+            ) from error
+        if command.shape not in ((), (1,)):
+            raise ValueError(
+                f"{self.SCENARIO}: the action is the {self.ACTION_NAME} command, shape (1,); "
+                f"got shape {command.shape}"
+            )
+        command = command.reshape(1)
+        if not np.isfinite(command).all():
+            raise ValueError(f"{self.SCENARIO}: the action must be finite, got {command[0]}")
+        return np.clip(command, -1.0, 1.0)
+
+    def _after_simulation(self) -> None:
+        """Hook run once per policy step after the simulation frames (spawning, clean-up)."""
+
+    def _update_kinematics(self) -> None:
+        dt = 1 / self.config["policy_frequency"]
+        speed, heading = self.vehicle.speed, self.vehicle.heading
+        previous_speed, previous_heading = self._previous_kinematics
+        yaw_rate = math.remainder(heading - previous_heading, 2 * math.pi) / dt
+        self._accelerations = ((speed - previous_speed) / dt, speed * yaw_rate)
+        self._previous_kinematics = (speed, heading)
+
+    # --- what scenarios define ----------------------------------------------------------------
+    def _route_progress(self) -> float:
+        """Metres along the route at the ego's position."""
+        raise NotImplementedError
+
+    def _route_frame(self) -> tuple[float, float]:
+        """(heading error [rad], lateral offset [m]) of the ego relative to its lane."""
+        raise NotImplementedError
+
+    def _outcome_flags(self) -> Outcome:
+        raise NotImplementedError
+
+    def _other_road_users(self) -> list:
+        return [v for v in self.road.vehicles if v is not self.vehicle] + list(self.road.objects)
+
+    def _comfort_penalty(self) -> float:
+        raise NotImplementedError
+
+    # --- reward, state, info ------------------------------------------------------------------
+    def _reward_terms(self, outcome: Outcome) -> dict[str, float]:
+        r = self.reward_config
+        return {
+            "success": r.success if outcome.success else 0.0,
+            "collision": r.collision if outcome.collision else 0.0,
+            "route_off": r.route_off if outcome.route_off else 0.0,
+            "speed": r.speed_weight * float(self.vehicle.speed),
+            "comfort": -self._comfort_penalty(),
+        }
+
+    def _reward(self, action) -> float:
+        return float(sum(self._terms.values()))
+
+    def _rewards(self, action) -> dict[str, float]:
+        return dict(self._terms)
+
+    def _is_terminated(self) -> bool:
+        return self._outcome.terminal
+
+    def _is_truncated(self) -> bool:
+        return self.time >= self.config["duration"]
+
+    def _time_to_collision(self) -> tuple[float, int]:
+        ego = self.vehicle
+        others = self._other_road_users()
+        if not others:
+            return NO_CONFLICT_TTC, -1
+        return time_to_collision(
+            ego.position,
+            ego.velocity,
+            ego.heading,
+            (ego.LENGTH / 2, ego.WIDTH / 2),
+            np.array([o.position for o in others]),
+            np.array([o.velocity for o in others]),
+            np.array([o.heading for o in others]),
+            np.array([(o.LENGTH / 2, o.WIDTH / 2) for o in others]),
+        )
+
+    def ego_state(self) -> np.ndarray:
+        heading_error, lateral_offset = self._route_frame()
+        return np.array(
+            [
+                self.vehicle.speed,
+                heading_error,
+                lateral_offset,
+                self._accelerations[0],
+                self._accelerations[1],
+                self._last_action,
+                self._distance,
+                self._ttc[0],
+            ],
+            dtype=np.float32,
+        )
+
+    def _info(self, obs, action=None) -> dict:
+        outcome = self._outcome
+        return {
+            "scenario": self.SCENARIO,
+            "distance": float(self._distance),
+            "is_success": bool(outcome.success),
+            "collision": bool(outcome.collision),
+            "route_off": bool(outcome.route_off),
+            "wrong_destination": bool(outcome.wrong_destination),
+            "speed": float(self.vehicle.speed),
+            "longitudinal_acceleration": float(self._accelerations[0]),
+            "lateral_acceleration": float(self._accelerations[1]),
+            "ttc": float(self._ttc[0]),
+            "reward_terms": dict(self._terms),
+            "density": self.density,
+            **self._scenario_info(),
+        }
+
+    def _scenario_info(self) -> dict:
+        return {}
+
+    # --- camera ---------------------------------------------------------------------------------
+    def camera_image(self) -> np.ndarray:
+        """The ego-centred RGB frame, (H, W, 3) uint8, with the blind spot blacked out if set."""
+        if self._camera_viewer is None:
+            viewer_config = dict(self.config)
+            viewer_config.update(
+                {
+                    "offscreen_rendering": True,
+                    "screen_width": self.camera.width,
+                    "screen_height": self.camera.height,
+                    "scaling": self.camera.scaling,
+                    "centering_position": list(self.camera.centering),
+                }
+            )
+            self._camera_viewer = EnvViewer(self, config=viewer_config)
+        self._camera_viewer.observer_vehicle = self.vehicle
+        self._camera_viewer.display()
+        image = self._camera_viewer.get_image()
+        if self.blind_spot:
+            x0, y0, x1, y1 = self.camera.blind_spot
+            h, w = image.shape[:2]
+            image[int(y0 * h) : int(y1 * h), int(x0 * w) : int(x1 * w)] = 0
+        return np.ascontiguousarray(image, dtype=np.uint8)
+
+    def close(self) -> None:
+        if self._camera_viewer is not None:
+            self._camera_viewer.close()
+            self._camera_viewer = None
+        super().close()

@@ -1,0 +1,341 @@
+"""Scripted expert drivers that read the simulator's true state.
+
+They are the stand-in demonstrators and the core of the surrogate human guide: not a person, and
+every output built on them says so. Each expert is called with the (unwrapped or wrapped)
+scenario environment and returns the action in [-1, 1] of shape (1,).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env.utils import wrap_to_pi
+
+from scenarios.base import DrivingScenario
+from scenarios.vehicles import PedalEgo, Pedestrian
+
+PEDESTRIAN_HALF = Pedestrian.LENGTH / 2
+
+
+def _unwrap(env) -> DrivingScenario:
+    base = getattr(env, "unwrapped", env)
+    if not isinstance(base, DrivingScenario):
+        raise TypeError(f"an expert drives a pta scenario, got {type(base).__name__}")
+    return base
+
+
+def lane_keeping_steering(vehicle, lane, max_steering: float, tau_lateral=1.0, tau_heading=0.45):
+    """Steering command in [-1, 1] that brings ``vehicle`` onto the centre line of ``lane``.
+
+    A cascade like highway-env's ``steering_control``: lateral error -> heading reference ->
+    yaw-rate -> steering angle, with gains softened for a 5 Hz controller and a smooth ride.
+    """
+    longitudinal, lateral = lane.local_coordinates(vehicle.position)
+    speed = max(vehicle.speed, 1.0)
+    lane_heading = lane.heading_at(longitudinal + speed * 0.3)
+    heading_command = np.arcsin(np.clip(-lateral / tau_lateral / speed, -1, 1))
+    heading_ref = lane_heading + np.clip(heading_command, -0.12, 0.12)
+    yaw_rate = wrap_to_pi(heading_ref - vehicle.heading) / tau_heading
+    slip = np.arcsin(np.clip(vehicle.LENGTH / 2 / speed * yaw_rate, -1, 1))
+    steering = np.arctan(2 * np.tan(slip))
+    return float(np.clip(steering / max_steering, -1.0, 1.0))
+
+
+class OvertakeExpert:
+    """Moves one lane left whenever the gaps in the next lane are safe, then keeps its lane.
+
+    Gap acceptance: the bumper-to-bumper gap to the next lane's leader must exceed
+    ``front_margin + front_headway * closing speed`` and the gap to its follower
+    ``rear_margin + rear_headway * the follower's closing speed``. A change that becomes unsafe
+    before the ego has crossed half-way is abandoned.
+    """
+
+    def __init__(
+        self,
+        front_margin: float = 6.0,
+        front_headway: float = 1.5,
+        rear_margin: float = 5.0,
+        rear_headway: float = 1.5,
+    ) -> None:
+        self.front_margin = front_margin
+        self.front_headway = front_headway
+        self.rear_margin = rear_margin
+        self.rear_headway = rear_headway
+        self.target_lane: int | None = None
+
+    def reset(self) -> None:
+        self.target_lane = None
+
+    def _lane(self, env, paper_lane: int):
+        return env.road.network.get_lane(("0", "1", env.LANES - paper_lane))
+
+    def gap_is_safe(self, env, paper_lane: int) -> bool:
+        ego = env.vehicle
+        lane = self._lane(env, paper_lane)
+        s_ego = lane.local_coordinates(ego.position)[0]
+        for other in env.road.vehicles:
+            if other is ego:
+                continue
+            s, lat = lane.local_coordinates(other.position)
+            if abs(lat) > lane.width_at(s) / 2 + 0.5:
+                continue
+            gap = abs(s - s_ego) - (other.LENGTH + ego.LENGTH) / 2
+            if s >= s_ego:
+                closing = max(ego.speed - other.speed, 0.0)
+                if gap < self.front_margin + self.front_headway * closing:
+                    return False
+            else:
+                closing = max(other.speed - ego.speed, 0.0)
+                if gap < self.rear_margin + self.rear_headway * closing:
+                    return False
+        return True
+
+    def __call__(self, env) -> np.ndarray:
+        env = _unwrap(env)
+        ego = env.vehicle
+        current = env.paper_lane()
+        if self.target_lane is None:
+            self.target_lane = current
+        if self.target_lane == current and current < env.LANES:
+            if self.gap_is_safe(env, current + 1):
+                self.target_lane = current + 1
+        elif self.target_lane != current:
+            # still in the old lane: abandon the change if the gap closed
+            if not self.gap_is_safe(env, self.target_lane):
+                lateral = self._lane(env, current).local_coordinates(ego.position)[1]
+                if abs(lateral) < 1.0:
+                    self.target_lane = current
+        lane = self._lane(env, self.target_lane)
+        steering = lane_keeping_steering(ego, lane, ego.MAX_STEERING)
+        return np.array([steering], dtype=np.float32)
+
+
+class LeftTurnExpert:
+    """Gap acceptance by rollout: go when the whole crossing stays clear, else stop at a line.
+
+    Every call rolls the ego forward along its planned route for a few speed profiles: *go*
+    (track the cruise speed), *stop at the entry line*, *stop before the south crosswalk*, *stop
+    before the west crosswalk*, and constant full brake / throttle as last resorts. Cars are
+    predicted along their routes at constant speed and, separately, speeding up; pedestrians walk
+    on at their speed once their kerb pause ends. The first profile in that order whose footprint
+    stays clear of everyone over ``horizon`` seconds is driven; if none is, the one with the
+    largest clearance.
+    """
+
+    BRAKE_MAX = PedalEgo.BRAKE_MAX
+
+    def __init__(
+        self,
+        cruise_speed: float = 8.0,
+        horizon: float = 6.5,
+        dt: float = 0.25,
+        margin: tuple[float, float] = (1.5, 0.8),
+        pedestrian_margin: float = 1.0,
+        comfort_deceleration: float = 2.5,
+    ) -> None:
+        self.cruise_speed = cruise_speed
+        self.dt = dt
+        self.times = np.arange(dt, horizon + 1e-9, dt)
+        self.margin = margin
+        self.pedestrian_margin = pedestrian_margin
+        self.comfort_deceleration = comfort_deceleration
+        self._route = None
+
+    def reset(self) -> None:
+        self._route = None
+
+    # --- the ego's route as a polyline with stop lines ------------------------------------------
+    def _route_geometry(self, env):
+        if self._route is None:
+            from scenarios.left_turn import EGO_ROUTE
+
+            points, offsets, total = [], [], 0.0
+            for index in EGO_ROUTE:
+                lane = env.road.network.get_lane(index)
+                offsets.append(total)
+                for s in np.arange(0.0, lane.length, 0.25):
+                    points.append((*lane.position(s, 0.0), lane.heading_at(s)))
+                total += lane.length
+            points = np.array(points)
+            points[:, 2] = np.unwrap(points[:, 2])
+            along = np.concatenate(
+                [[0.0], np.cumsum(np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1))]
+            )
+            half = env.vehicle.LENGTH / 2
+            entry = offsets[1]
+            crosswalks = env.crosswalk_positions()
+            stops = {
+                "entry": entry - half - 1.5,
+                "south_crosswalk": crosswalks["south"] - half - PEDESTRIAN_HALF - 1.5,
+                "west_crosswalk": crosswalks["west"] - half - PEDESTRIAN_HALF - 1.5,
+            }
+            self._route = (along, points, stops)
+        return self._route
+
+    def _ego_progress(self, env) -> float:
+        along, points, _ = self._route_geometry(env)
+        return float(along[np.argmin(np.linalg.norm(points[:, :2] - env.vehicle.position, axis=1))])
+
+    def _pedal(self, kind: str, value, s: float, v: float) -> float:
+        """The pedal a profile applies at route position ``s`` and speed ``v``."""
+        if kind == "hold":
+            return value
+        if value is None:
+            return float(np.clip(0.6 * (self.cruise_speed - v), -1.0, 1.0))
+        room = max(value - s, 0.0)
+        target = (
+            0.0
+            if room < 0.3
+            else min(self.cruise_speed, np.sqrt(2 * self.comfort_deceleration * room))
+        )
+        # above the stopping curve: add the braking needed to stop at the line
+        braking = v**2 / (2 * max(room, 0.3)) / self.BRAKE_MAX if v > target else 0.0
+        return float(np.clip(0.6 * (target - v) - braking, -1.0, 1.0))
+
+    def _rollouts(self, env, profiles):
+        """Ego positions (P, T, 2), headings (P, T) and first pedals (P,) for speed profiles.
+
+        A profile is ``("track", stop_s)`` (cruise, stopping at ``stop_s`` if given) or
+        ``("hold", pedal)`` (a constant pedal).
+        """
+        ego = env.vehicle
+        along, points, _ = self._route_geometry(env)
+        n = len(profiles)
+        s = np.full(n, self._ego_progress(env))
+        v = np.full(n, ego.speed)
+        xs = np.empty((n, len(self.times)))
+        first = np.zeros(n)
+        for k in range(len(self.times)):
+            pedal = np.array(
+                [self._pedal(*profile, s[i], v[i]) for i, profile in enumerate(profiles)]
+            )
+            if k == 0:
+                first = pedal.copy()
+            acceleration = np.where(pedal >= 0, pedal * ego.THROTTLE_MAX, pedal * ego.BRAKE_MAX)
+            v_next = np.clip(v + acceleration * self.dt, 0.0, ego.MAX_SPEED)
+            s = s + 0.5 * (v + v_next) * self.dt
+            v = v_next
+            xs[:, k] = s
+        xs = np.minimum(xs, along[-1])
+        xy = np.stack([np.interp(xs, along, points[:, 0]), np.interp(xs, along, points[:, 1])], -1)
+        return xy, np.interp(xs, along, points[:, 2]), first
+
+    # --- the others -----------------------------------------------------------------------------
+    def _predictions(self, env):
+        """Positions (N, T, 2), headings (N, T), half extents (N, 2), is-pedestrian (N,)."""
+        ego = env.vehicle
+        positions, headings, extents = [], [], []
+        network = env.road.network
+        for vehicle in env.road.vehicles:
+            if vehicle is ego:
+                continue
+            route = list(vehicle.route or [])
+            if not route or route[0][:2] != vehicle.lane_index[:2]:
+                route = [vehicle.lane_index] + route  # the route may already omit this lane
+            s0 = vehicle.lane.local_coordinates(vehicle.position)[0]
+            speed = max(vehicle.speed, 0.0)
+            profiles = [speed * self.times]
+            target = getattr(vehicle, "target_speed", speed)
+            if speed < target - 1.0:  # a slow or stopped car may move off
+                speeding = np.minimum(speed + 1.5 * np.maximum(self.times - 1.0, 0.0), target)
+                profiles.append(np.cumsum(speeding * self.dt))
+            extent = (vehicle.LENGTH / 2 + self.margin[0], vehicle.WIDTH / 2 + self.margin[1])
+            for distances in profiles:
+                pose = [
+                    network.position_heading_along_route(route, s0 + d, 0.0, vehicle.lane_index)
+                    for d in distances
+                ]
+                positions.append(np.array([p for p, _ in pose]))
+                headings.append(np.array([h for _, h in pose]))
+                extents.append(extent)
+        for pedestrian in env.road.pedestrians:
+            positions.append(pedestrian.position_after(self.times))
+            headings.append(np.full(len(self.times), pedestrian.heading))
+            size = pedestrian.LENGTH / 2 + self.pedestrian_margin
+            extents.append((size, size))
+        is_pedestrian = np.arange(len(positions)) >= len(positions) - len(env.road.pedestrians)
+        if not positions:
+            empty = np.zeros((0, len(self.times)))
+            return empty[..., None].repeat(2, -1), empty, np.zeros((0, 2)), np.zeros(0, bool)
+        return np.array(positions), np.array(headings), np.array(extents), is_pedestrian
+
+    def clearances(self, env, ego_xy, ego_heading) -> tuple[np.ndarray, np.ndarray]:
+        """Smallest normalised separation per ego rollout from cars and from pedestrians.
+
+        Above 1 the footprints (inflated by the margins) stay apart over the whole horizon.
+        """
+        ego = env.vehicle
+        others_xy, others_heading, extents, is_pedestrian = self._predictions(env)
+        if len(others_xy) == 0:
+            return np.full(len(ego_xy), np.inf), np.full(len(ego_xy), np.inf)
+        rel = others_xy[None] - ego_xy[:, None]  # (P, N, T, 2)
+        c, s = np.cos(ego_heading)[:, None], np.sin(ego_heading)[:, None]
+        dx = rel[..., 0] * c + rel[..., 1] * s
+        dy = -rel[..., 0] * s + rel[..., 1] * c
+        phi = others_heading[None] - ego_heading[:, None]
+        cos_p, sin_p = np.abs(np.cos(phi)), np.abs(np.sin(phi))
+        hx = ego.LENGTH / 2 + extents[None, :, None, 0] * cos_p + extents[None, :, None, 1] * sin_p
+        hy = ego.WIDTH / 2 + extents[None, :, None, 0] * sin_p + extents[None, :, None, 1] * cos_p
+        q = np.sqrt((dx / hx) ** 2 + (dy / hy) ** 2).min(axis=2)  # (P, N)
+        # Cars closing on the ego from behind, going its way, are theirs to keep clear of it.
+        forward = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+        rel0 = others_xy[:, 0] - ego.position
+        behind = rel0 @ forward < 0
+        near_lane = np.abs(rel0 @ np.array([-forward[1], forward[0]])) < 6.0
+        same_way = np.cos(others_heading[:, 0] - ego.heading) > 0.5
+        q = np.where((behind & near_lane & same_way & ~is_pedestrian)[None], np.inf, q)
+        vehicles = np.where(is_pedestrian[None], np.inf, q).min(axis=1)
+        pedestrians = np.where(is_pedestrian[None], q, np.inf).min(axis=1)
+        return vehicles, pedestrians
+
+    def _leader_stop(self, env, s_ego: float) -> float | None:
+        """Where to stop behind the nearest car ahead on the ego's own route, if any."""
+        along, points, _ = self._route_geometry(env)
+        ego = env.vehicle
+        best = None
+        for vehicle in env.road.vehicles:
+            if vehicle is ego:
+                continue
+            distances = np.linalg.norm(points[:, :2] - vehicle.position, axis=1)
+            k = int(np.argmin(distances))
+            if (
+                distances[k] > 1.5
+                or along[k] <= s_ego
+                or np.cos(vehicle.heading - points[k, 2]) < 0.7
+            ):
+                continue
+            stop = along[k] - (vehicle.LENGTH + ego.LENGTH) / 2 - 2.0
+            best = stop if best is None else min(best, stop)
+        return best
+
+    def __call__(self, env) -> np.ndarray:
+        env = _unwrap(env)
+        _, _, stops = self._route_geometry(env)
+        s = self._ego_progress(env)
+        leader = self._leader_stop(env, s)
+        lines = [None] + sorted(stops.values(), reverse=True)
+        if leader is not None:
+            lines = [line if line is not None and line < leader else leader for line in lines]
+        profiles = [
+            ("track", line) for line in dict.fromkeys(lines) if line is None or line > s - 0.2
+        ]
+        profiles += [("hold", -1.0), ("hold", 1.0), ("hold", 0.5)]
+        xy, heading, first = self._rollouts(env, profiles)
+        cars, pedestrians = self.clearances(env, xy, heading)
+        safe = np.flatnonzero((cars > 1.0) & (pedestrians > 1.0))
+        if len(safe):
+            index = int(safe[0])
+        else:  # nothing is clear of everyone: never risk a pedestrian, then best effort on cars
+            spare_pedestrians = pedestrians > 1.0
+            score = np.where(spare_pedestrians, cars, -np.inf)
+            index = (
+                int(np.argmax(score)) if spare_pedestrians.any() else int(np.argmax(pedestrians))
+            )
+        return np.array([first[index]], dtype=np.float32)
+
+
+def make_expert(scenario: str):
+    """The scripted expert of a scenario, by short name (``overtake`` or ``left_turn``)."""
+    experts = {"overtake": OvertakeExpert, "left_turn": LeftTurnExpert}
+    if scenario not in experts:
+        raise ValueError(f"no expert for scenario {scenario!r}; choose one of {sorted(experts)}")
+    return experts[scenario]()
