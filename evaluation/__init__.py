@@ -1,0 +1,1 @@
+"""Evaluation and benchmarks: what composes scenarios and policies to measure them."""

@@ -1,0 +1,147 @@
+"""``make bench``: simulator throughput of each scenario against raw highway-env, in one run.
+
+Each scenario is timed beside the highway-env environment it is built on, configured with the
+same simulation and policy frequencies, the same camera size and about the same traffic, driven by
+the same zero action, resets included. Runs are interleaved (ours, raw, ours, raw, ...) so that
+machine noise hits both alike; the table reports the median of ``--repeats`` runs and the
+overhead ``raw / ours - 1``.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers highway-v0 and intersection-v0)
+import numpy as np
+
+import scenarios
+from scenarios.left_turn import LeftTurnEnv
+from scenarios.overtake import OvertakeEnv
+
+
+@dataclass
+class BenchConfig:
+    steps: int = 300
+    """Environment steps per timed run."""
+    repeats: int = 5
+    """Timed runs per environment; the median is reported."""
+    seed: int = 0
+    """Reset seed of the first episode of each run."""
+    json: str | None = "outputs/bench/simulator.json"
+    """Where to write the results (None: print only)."""
+
+
+def raw_overtake() -> gym.Env:
+    """highway-v0 at the Overtake settings: 3 lanes, 8 vehicles, 15/5 Hz, 80x45 camera."""
+    camera = OvertakeEnv.camera
+    return gym.make(
+        "highway-v0",
+        config={
+            "lanes_count": 3,
+            "vehicles_count": 8,
+            "simulation_frequency": 15,
+            "policy_frequency": 5,
+            "duration": 15,
+            "action": {"type": "ContinuousAction", "longitudinal": False, "lateral": True},
+            "observation": {
+                "type": "GrayscaleObservation",
+                "observation_shape": (camera.width, camera.height),
+                "stack_size": 1,
+                "weights": [0.2989, 0.5870, 0.1140],
+                "scaling": camera.scaling,
+            },
+        },
+    )
+
+
+def raw_left_turn() -> gym.Env:
+    """intersection-v0 at the LeftTurn settings: 15/5 Hz, connected-lane IDM, 80x45 camera."""
+    camera = LeftTurnEnv.camera
+    traffic = LeftTurnEnv.traffic
+    return gym.make(
+        "intersection-v0",
+        config={
+            "simulation_frequency": 15,
+            "policy_frequency": 5,
+            "duration": 35,
+            "neighbour_vehicles_connected_lanes": True,
+            "initial_vehicle_count": traffic.initial_vehicles,
+            "spawn_probability": traffic.spawn_rate / 5,
+            "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": False},
+            "observation": {
+                "type": "GrayscaleObservation",
+                "observation_shape": (camera.width, camera.height),
+                "stack_size": 1,
+                "weights": [0.2989, 0.5870, 0.1140],
+                "scaling": camera.scaling,
+            },
+        },
+    )
+
+
+def steps_per_second(env: gym.Env, steps: int, seed: int) -> float:
+    action = np.zeros(env.action_space.shape, dtype=np.float32)
+    env.reset(seed=seed)
+    episode = 0
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            episode += 1
+            env.reset(seed=seed + episode)
+    return steps / (time.perf_counter() - start)
+
+
+def bench_simulators(config: BenchConfig) -> list[dict]:
+    pairs = {
+        "overtake": (lambda: gym.make(scenarios.ENV_IDS["overtake"]), raw_overtake),
+        "left_turn": (lambda: gym.make(scenarios.ENV_IDS["left_turn"]), raw_left_turn),
+    }
+    rows = []
+    for name, (make_ours, make_raw) in pairs.items():
+        ours_env, raw_env = make_ours(), make_raw()
+        steps_per_second(ours_env, 20, config.seed)  # warm-up: pygame surfaces, imports
+        steps_per_second(raw_env, 20, config.seed)
+        ours, raw = [], []
+        for repeat in range(config.repeats):
+            ours.append(steps_per_second(ours_env, config.steps, config.seed + 100 * repeat))
+            raw.append(steps_per_second(raw_env, config.steps, config.seed + 100 * repeat))
+        ours_env.close()
+        raw_env.close()
+        rows.append(
+            {
+                "scenario": name,
+                "ours_steps_per_s": statistics.median(ours),
+                "raw_highway_env_steps_per_s": statistics.median(raw),
+                "overhead": statistics.median(raw) / statistics.median(ours) - 1.0,
+                "repeats": config.repeats,
+                "steps": config.steps,
+            }
+        )
+    return rows
+
+
+def main() -> None:
+    config = draccus.parse(config_class=BenchConfig)
+    rows = bench_simulators(config)
+    print(f"simulator throughput, zero action, median of {config.repeats} x {config.steps} steps")
+    print(f"{'scenario':<10} {'ours [steps/s]':>15} {'raw highway-env':>16} {'overhead':>9}")
+    for row in rows:
+        print(
+            f"{row['scenario']:<10} {row['ours_steps_per_s']:>15.1f} "
+            f"{row['raw_highway_env_steps_per_s']:>16.1f} {row['overhead']:>+9.1%}"
+        )
+    if config.json:
+        path = Path(config.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(rows, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

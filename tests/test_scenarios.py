@@ -1,0 +1,260 @@
+"""The two scenarios on the real highway-env simulator."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import scenarios
+from scenarios.base import STATE_FIELDS
+from scenarios.config import REWARD_TERMS, RewardConfig
+from scenarios.left_turn import EGO_ROUTE
+from scenarios.vehicles import Car, Pedestrian
+
+IDS = list(scenarios.ENV_IDS.values())
+
+
+def make(name: str, **kwargs):
+    return gym.make(scenarios.ENV_IDS[name], **kwargs)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_env_checker_passes(env_id):
+    env = gym.make(env_id)
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_observation_is_camera_and_documented_state(env_id):
+    env = gym.make(env_id)
+    obs, info = env.reset(seed=3)
+    assert obs["image"].shape == (45, 80, 3) and obs["image"].dtype == np.uint8
+    assert obs["state"].shape == (len(STATE_FIELDS),) and obs["state"].dtype == np.float32
+    assert obs["image"].std() > 0, "the camera renders a scene, not a blank frame"
+    assert env.observation_space.contains(obs)
+    for key in ("distance", "is_success", "collision", "route_off", "speed", "ttc"):
+        assert key in info
+    assert info["distance"] == 0.0
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_same_seed_same_episode_other_seed_other_episode(env_id):
+    def rollout(seed):
+        env = gym.make(env_id)
+        obs, _ = env.reset(seed=seed)
+        frames, rewards = [obs["image"]], []
+        for k in range(8):
+            obs, reward, terminated, truncated, _ = env.step(np.array([0.3 * np.sin(k)]))
+            frames.append(obs["image"])
+            rewards.append(reward)
+            if terminated or truncated:
+                break
+        return np.stack(frames), rewards
+
+    a, b, c = rollout(11), rollout(11), rollout(12)
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1] == b[1]
+    assert not np.array_equal(a[0], c[0])
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_bad_actions_and_options_are_clear_errors(env_id):
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan]))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(2))
+    with pytest.raises(TypeError, match="number"):
+        env.step("left")
+    with pytest.raises(TypeError, match="unknown option"):
+        gym.make(env_id, traffic_density=0.7)
+    with pytest.raises(ValueError, match="density"):
+        gym.make(env_id, density=0.0)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_out_of_range_action_is_clipped(env_id):
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    obs, *_ = env.step(np.array([7.0]))
+    assert obs["state"][STATE_FIELDS.index("last_action")] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_blind_spot_blacks_out_its_region(env_id):
+    plain = gym.make(env_id).reset(seed=5)[0]["image"]
+    blind = gym.make(env_id, blind_spot=True).reset(seed=5)[0]["image"]
+    x0, y0, x1, y1 = gym.make(env_id).unwrapped.camera.blind_spot
+    region = (slice(int(y0 * 45), int(y1 * 45)), slice(int(x0 * 80), int(x1 * 80)))
+    assert (blind[region] == 0).all()
+    assert plain[region].any()
+    outside = np.ones(plain.shape[:2], bool)
+    outside[region] = False
+    np.testing.assert_array_equal(plain[outside], blind[outside])
+
+
+@pytest.mark.parametrize("name", ["overtake", "left_turn"])
+def test_lower_density_means_fewer_road_users(name):
+    def count(density):
+        env = make(name, density=density)
+        total = 0
+        for seed in range(6):
+            env.reset(seed=seed)
+            road = env.unwrapped.road
+            total += len(road.vehicles) + len(getattr(road, "pedestrians", []))
+        return total
+
+    assert count(0.5) < count(1.0)
+
+
+def test_timeout_truncates():
+    env = make("overtake", config={"duration": 1.0})
+    env.reset(seed=0)
+    outcomes = []
+    for _ in range(5):
+        _, _, terminated, truncated, _ = env.step(np.zeros(1))
+        outcomes.append((terminated, truncated))
+    assert outcomes[-1] == (False, True)
+    assert not any(t for _, t in outcomes[:-1])
+
+
+# --- Overtake: constructed situations --------------------------------------------------------
+
+
+def overtake_alone(seed=0):
+    env = make("overtake")
+    env.reset(seed=seed)
+    base = env.unwrapped
+    base.road.vehicles = [base.vehicle]
+    return env, base
+
+
+def put_ego(base, paper_lane: int, distance: float):
+    lane = base.road.network.get_lane(("0", "1", base.LANES - paper_lane))
+    x = base.traffic.ego_start_x + distance
+    base.vehicle.position = lane.position(x, 0.0)
+    base.vehicle.heading = 0.0
+    base.vehicle.lane_index = ("0", "1", base.LANES - paper_lane)
+    base.vehicle.lane = lane
+
+
+def test_overtake_speed_and_comfort_terms():
+    env, base = overtake_alone()
+    _, reward, _, _, info = env.step(np.array([0.5]))
+    terms = info["reward_terms"]
+    assert set(terms) == set(REWARD_TERMS)
+    r = RewardConfig()
+    assert terms["speed"] == pytest.approx(r.speed_weight * info["speed"])
+    assert terms["comfort"] == pytest.approx(-r.steering_comfort_weight * 0.5)
+    assert reward == pytest.approx(sum(terms.values()))
+    assert terms["success"] == terms["collision"] == terms["route_off"] == 0.0
+
+
+def test_overtake_collision():
+    env, base = overtake_alone()
+    ego = base.vehicle
+    blocker = Car(base.road, ego.position + np.array([4.0, 0.0]), 0.0, 0.0)
+    blocker.target_speed = 0.0
+    base.road.vehicles.append(blocker)
+    _, _, terminated, _, info = env.step(np.zeros(1))
+    assert terminated and info["collision"] and not info["is_success"]
+    assert info["reward_terms"]["collision"] == RewardConfig().collision
+
+
+def test_overtake_route_off_when_steering_off_the_road():
+    env, _ = overtake_alone()
+    for _ in range(40):
+        _, _, terminated, _, info = env.step(np.array([1.0]))  # hard right, off lane 1
+        if terminated:
+            break
+    assert info["route_off"] and not info["collision"]
+    assert info["reward_terms"]["route_off"] == RewardConfig().route_off
+
+
+def test_overtake_success_only_in_lane_3():
+    env, base = overtake_alone()
+    put_ego(base, paper_lane=3, distance=99.0)
+    _, _, terminated, _, info = env.step(np.zeros(1))
+    assert terminated and info["is_success"] and info["lane"] == 3
+    assert info["reward_terms"]["success"] == RewardConfig().success
+
+    env, base = overtake_alone()
+    put_ego(base, paper_lane=2, distance=99.0)
+    _, _, terminated, _, info = env.step(np.zeros(1))
+    assert terminated and info["wrong_destination"] and not info["is_success"]
+    assert info["reward_terms"]["success"] == 0.0
+
+
+def test_overtake_never_steering_cannot_succeed():
+    env = make("overtake")
+    for seed in range(3):
+        env.reset(seed=seed)
+        done = False
+        while not done:
+            _, _, terminated, truncated, info = env.step(np.zeros(1))
+            done = terminated or truncated
+        assert not info["is_success"]
+        assert info["lane"] == 1
+
+
+# --- Left turn: constructed situations -------------------------------------------------------
+
+
+def left_turn_alone(seed=0):
+    env = make("left_turn")
+    env.reset(seed=seed)
+    base = env.unwrapped
+    base.road.vehicles = [base.vehicle]
+    base.road.pedestrians = []
+    base.road.objects = []
+    base.traffic = type(base.traffic)(spawn_rate=0.0, pedestrian_rate=0.0)
+    return env, base
+
+
+def test_left_turn_comfort_is_acceleration_penalty():
+    env, base = left_turn_alone()
+    _, _, _, _, info = env.step(np.array([1.0]))
+    r = RewardConfig()
+    acc = info["longitudinal_acceleration"]
+    assert acc > 0
+    assert info["reward_terms"]["comfort"] == pytest.approx(
+        -r.acceleration_comfort_weight * abs(acc)
+    )
+
+
+def test_left_turn_hitting_a_pedestrian_is_a_collision():
+    env, base = left_turn_alone()
+    ego = base.vehicle
+    ahead = ego.position + 4.0 * ego.direction
+    walker = Pedestrian(base.road, ahead, ahead + np.array([0.0, 0.1]), speed=0.0, wait=100.0)
+    base.road.pedestrians = [walker]
+    base.road.objects = [walker]
+    for _ in range(10):
+        _, _, terminated, _, info = env.step(np.array([1.0]))
+        if terminated:
+            break
+    assert info["collision"] and info["hit_pedestrian"]
+    assert info["reward_terms"]["collision"] == RewardConfig().collision
+
+
+def test_left_turn_braking_stops_without_reversing():
+    env, base = left_turn_alone()
+    for _ in range(15):
+        obs, *_ = env.step(np.array([-1.0]))
+    assert base.vehicle.speed == 0.0
+    before = base.vehicle.position.copy()
+    env.step(np.array([-1.0]))
+    np.testing.assert_allclose(base.vehicle.position, before)
+
+
+def test_left_turn_success_only_at_the_west_exit():
+    env, base = left_turn_alone()
+    done, info = False, {}
+    while not done:
+        _, _, terminated, truncated, info = env.step(np.array([0.5]))
+        done = terminated or truncated
+    assert info["is_success"], info
+    assert base.vehicle.lane_index[:2] == EGO_ROUTE[2][:2]
+    assert info["distance"] == pytest.approx(base.route_length(), abs=2.0)
+    assert info["reward_terms"]["success"] == RewardConfig().success
