@@ -40,6 +40,10 @@ STATE_FIELDS = (
 - ``ttc`` [s], time to collision with the most critical road user (10 = none).
 """
 
+STATE_LOW = np.array([0.0, -np.pi, -50.0, -100.0, -100.0, -1.0, 0.0, 0.0], dtype=np.float32)
+STATE_HIGH = np.array([50.0, np.pi, 50.0, 100.0, 100.0, 1.0, 1000.0, 10.0], dtype=np.float32)
+"""Bounds of the state fields; values are clipped into them (none is reached in normal driving)."""
+
 
 @dataclass
 class Outcome:
@@ -86,7 +90,7 @@ class CameraObservation(ObservationType):
                 "image": spaces.Box(
                     0, 255, shape=(self.camera.height, self.camera.width, 3), dtype=np.uint8
                 ),
-                "state": spaces.Box(-np.inf, np.inf, shape=(len(STATE_FIELDS),), dtype=np.float32),
+                "state": spaces.Box(STATE_LOW, STATE_HIGH, dtype=np.float32),
             }
         )
 
@@ -300,7 +304,7 @@ class DrivingScenario(AbstractEnv):
                 self._ttc[0],
             ],
             dtype=np.float32,
-        )
+        ).clip(STATE_LOW, STATE_HIGH)
 
     def _info(self, obs, action=None) -> dict:
         outcome = self._outcome
