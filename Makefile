@@ -8,7 +8,7 @@ export XDG_RUNTIME_DIR ?= /tmp
 EPISODES ?= 50
 SEED ?= 0
 
-.PHONY: install demo test lint bench drive clean
+.PHONY: install demo test lint bench drive scenario-table clean
 
 install: $(STAMP)
 
@@ -36,6 +36,10 @@ test: lint
 
 bench: install
 	$(PY) -m evaluation.bench
+
+## The README's scenario table: expert, zero and random drivers on both scenarios.
+scenario-table: install
+	$(PY) -m evaluation.scenario_table --episodes=$(EPISODES) --seed=$(SEED)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
