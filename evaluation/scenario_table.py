@@ -28,10 +28,13 @@ def main() -> None:
     config = draccus.parse(config_class=TableConfig)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
+    last_seed = config.seed + config.episodes - 1
     lines = [
-        f"{config.episodes} episodes per row, reset seeds {config.seed}..{config.seed + config.episodes - 1}, training density",
+        f"{config.episodes} episodes per row, reset seeds {config.seed}..{last_seed}, "
+        "training density",
         "",
-        "| scenario | driver | success | collision | route-off | wrong dest. | distance [m] | steps/s |",
+        "| scenario | driver | success | collision | route-off | wrong dest. "
+        "| distance [m] | steps/s |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for scenario in ("overtake", "left_turn"):
