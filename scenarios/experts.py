@@ -168,6 +168,8 @@ class LeftTurnExpert:
                 "south_crosswalk": crosswalks["south"] - half - PEDESTRIAN_HALF - 1.5,
                 "west_crosswalk": crosswalks["west"] - half - PEDESTRIAN_HALF - 1.5,
             }
+            stops["box_exit"] = offsets[2] + half + 0.5  # the ego wholly out of the box
+            stops["box_entry"] = offsets[1] - half  # the ego's nose at the box
             self._route = (along, points, stops)
         return self._route
 
@@ -312,8 +314,11 @@ class LeftTurnExpert:
         _, _, stops = self._route_geometry(env)
         s = self._ego_progress(env)
         leader = self._leader_stop(env, s)
-        lines = [None] + sorted(stops.values(), reverse=True)
+        lines = [None] + sorted((v for k, v in stops.items() if "box" not in k), reverse=True)
         if leader is not None:
+            if s < stops["box_entry"] and leader < stops["box_exit"]:
+                # do not block the box: enter only when there is room behind the car ahead
+                lines = [line for line in lines if line is not None and line <= stops["entry"]]
             lines = [line if line is not None and line < leader else leader for line in lines]
         profiles = [
             ("track", line) for line in dict.fromkeys(lines) if line is None or line > s - 0.2
