@@ -2,9 +2,9 @@
 
 Each scenario is timed beside the highway-env environment it is built on, configured with the
 same simulation and policy frequencies, the same camera size and about the same traffic, driven by
-the same zero action, resets included. Runs are interleaved (ours, raw, ours, raw, ...) so that
-machine noise hits both alike; the table reports the median of ``--repeats`` runs and the
-overhead ``raw / ours - 1``.
+the same zero action. Steps and resets are timed apart (a reset pre-simulates traffic). Runs are
+interleaved (ours, raw, ours, raw, ...) so that machine noise hits both alike; the table reports
+the median of ``--repeats`` runs and the overhead ``raw / ours - 1``.
 """
 
 from __future__ import annotations
@@ -86,16 +86,25 @@ def raw_left_turn() -> gym.Env:
 
 
 def steps_per_second(env: gym.Env, steps: int, seed: int) -> float:
+    """Step throughput, timing ``env.step`` only (resets are timed by ``resets_per_second``)."""
     action = np.zeros(env.action_space.shape, dtype=np.float32)
     env.reset(seed=seed)
-    episode = 0
-    start = time.perf_counter()
+    episode, elapsed = 0, 0.0
     for _ in range(steps):
+        start = time.perf_counter()
         _, _, terminated, truncated, _ = env.step(action)
+        elapsed += time.perf_counter() - start
         if terminated or truncated:
             episode += 1
             env.reset(seed=seed + episode)
-    return steps / (time.perf_counter() - start)
+    return steps / elapsed
+
+
+def resets_per_second(env: gym.Env, resets: int, seed: int) -> float:
+    start = time.perf_counter()
+    for k in range(resets):
+        env.reset(seed=seed + k)
+    return resets / (time.perf_counter() - start)
 
 
 def bench_simulators(config: BenchConfig) -> list[dict]:
@@ -108,10 +117,13 @@ def bench_simulators(config: BenchConfig) -> list[dict]:
         ours_env, raw_env = make_ours(), make_raw()
         steps_per_second(ours_env, 20, config.seed)  # warm-up: pygame surfaces, imports
         steps_per_second(raw_env, 20, config.seed)
-        ours, raw = [], []
+        ours, raw, ours_resets, raw_resets = [], [], [], []
         for repeat in range(config.repeats):
-            ours.append(steps_per_second(ours_env, config.steps, config.seed + 100 * repeat))
-            raw.append(steps_per_second(raw_env, config.steps, config.seed + 100 * repeat))
+            seed = config.seed + 100 * repeat
+            ours.append(steps_per_second(ours_env, config.steps, seed))
+            raw.append(steps_per_second(raw_env, config.steps, seed))
+            ours_resets.append(resets_per_second(ours_env, 10, seed))
+            raw_resets.append(resets_per_second(raw_env, 10, seed))
         ours_env.close()
         raw_env.close()
         rows.append(
@@ -120,6 +132,8 @@ def bench_simulators(config: BenchConfig) -> list[dict]:
                 "ours_steps_per_s": statistics.median(ours),
                 "raw_highway_env_steps_per_s": statistics.median(raw),
                 "overhead": statistics.median(raw) / statistics.median(ours) - 1.0,
+                "ours_resets_per_s": statistics.median(ours_resets),
+                "raw_highway_env_resets_per_s": statistics.median(raw_resets),
                 "repeats": config.repeats,
                 "steps": config.steps,
             }
@@ -131,11 +145,15 @@ def main() -> None:
     config = draccus.parse(config_class=BenchConfig)
     rows = bench_simulators(config)
     print(f"simulator throughput, zero action, median of {config.repeats} x {config.steps} steps")
-    print(f"{'scenario':<10} {'ours [steps/s]':>15} {'raw highway-env':>16} {'overhead':>9}")
+    print(
+        "| scenario | ours [steps/s] | raw highway-env [steps/s] | overhead | resets/s ours / raw |"
+    )
+    print("|---|---|---|---|---|")
     for row in rows:
         print(
-            f"{row['scenario']:<10} {row['ours_steps_per_s']:>15.1f} "
-            f"{row['raw_highway_env_steps_per_s']:>16.1f} {row['overhead']:>+9.1%}"
+            f"| {row['scenario']} | {row['ours_steps_per_s']:.1f} | "
+            f"{row['raw_highway_env_steps_per_s']:.1f} | {row['overhead']:+.1%} | "
+            f"{row['ours_resets_per_s']:.1f} / {row['raw_highway_env_resets_per_s']:.1f} |"
         )
     if config.json:
         path = Path(config.json)

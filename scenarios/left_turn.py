@@ -76,6 +76,16 @@ class LeftTurnRoad(RegulatedRoad):
         finally:
             self.vehicles = vehicles
 
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        # Only pedestrians on the carriageway can be a car's leader; leaving the ones on the
+        # kerbs out of the search keeps pedestrians from slowing every IDM car's lookup.
+        objects = self.objects
+        self.objects = [p for p in self.pedestrians if p.on_carriageway()]
+        try:
+            return super().neighbour_vehicles(vehicle, lane_index)
+        finally:
+            self.objects = objects
+
     def step(self, dt: float) -> None:
         for pedestrian in self.pedestrians:
             pedestrian.step(dt)
@@ -182,7 +192,7 @@ class LeftTurnEnv(DrivingScenario):
 
     def _crosswalks(self) -> list[tuple[tuple[float, float], tuple[float, float]]]:
         """Two crosswalks, as kerb-to-kerb segments: the south arm and the west arm."""
-        half_road = AbstractLane.DEFAULT_WIDTH + 2.0  # one lane each way and a 2 m kerb
+        half_road = AbstractLane.DEFAULT_WIDTH + Pedestrian.KERB  # a lane each way, kerbs
         south_y, west_x = self._crosswalk_lines()
         return [
             ((-half_road, south_y), (half_road, south_y)),

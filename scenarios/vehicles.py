@@ -141,6 +141,12 @@ class Pedestrian(RoadObject):
         self.collidable = False
         self.color = (250, 220, 40)
 
+    KERB = 2.0
+    """Width of the kerb at each end of the crosswalk [m]."""
+
+    def on_carriageway(self) -> bool:
+        return self.KERB < self.along < self.span - self.KERB
+
     def position_after(self, times: np.ndarray) -> np.ndarray:
         """Where the pedestrian will be after each of ``times`` seconds, (T, 2)."""
         walked = np.maximum(times - self.wait, 0.0) * self.walk_speed
