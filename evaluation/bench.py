@@ -23,6 +23,7 @@ import numpy as np
 import scenarios
 from scenarios.left_turn import LeftTurnEnv
 from scenarios.overtake import OvertakeEnv
+from scenarios.state import GRAY_WEIGHTS
 
 
 @dataclass
@@ -37,6 +38,17 @@ class BenchConfig:
     """Where to write the results (None: print only)."""
 
 
+def camera_observation(camera) -> dict:
+    """highway-env's own image observation at the scenario camera's size and scale."""
+    return {
+        "type": "GrayscaleObservation",
+        "observation_shape": (camera.width, camera.height),
+        "stack_size": 1,
+        "weights": list(GRAY_WEIGHTS),
+        "scaling": camera.scaling,
+    }
+
+
 def raw_overtake() -> gym.Env:
     """highway-v0 at the Overtake settings: 3 lanes, 8 vehicles, 15/5 Hz, 80x45 camera."""
     camera = OvertakeEnv.camera
@@ -49,13 +61,7 @@ def raw_overtake() -> gym.Env:
             "policy_frequency": 5,
             "duration": 15,
             "action": {"type": "ContinuousAction", "longitudinal": False, "lateral": True},
-            "observation": {
-                "type": "GrayscaleObservation",
-                "observation_shape": (camera.width, camera.height),
-                "stack_size": 1,
-                "weights": [0.2989, 0.5870, 0.1140],
-                "scaling": camera.scaling,
-            },
+            "observation": camera_observation(camera),
         },
     )
 
@@ -74,13 +80,7 @@ def raw_left_turn() -> gym.Env:
             "initial_vehicle_count": traffic.initial_vehicles,
             "spawn_probability": traffic.spawn_rate / 5,
             "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": False},
-            "observation": {
-                "type": "GrayscaleObservation",
-                "observation_shape": (camera.width, camera.height),
-                "stack_size": 1,
-                "weights": [0.2989, 0.5870, 0.1140],
-                "scaling": camera.scaling,
-            },
+            "observation": camera_observation(camera),
         },
     )
 
