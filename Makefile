@@ -7,8 +7,10 @@ export XDG_RUNTIME_DIR ?= /tmp
 
 EPISODES ?= 50
 SEED ?= 0
+SCENARIO ?= overtake
+DRIVER ?= expert
 
-.PHONY: install demo test lint bench drive scenario-table clean
+.PHONY: install demo test lint bench drive scenario-table record mcap-summary clean
 
 install: $(STAMP)
 
@@ -26,6 +28,17 @@ demo: install
 ## One scenario, one driver: make drive SCENARIO=left_turn DRIVER=zero EPISODES=50
 drive: install
 	$(PY) -m scenarios.drive --scenario=$(SCENARIO) --driver=$(DRIVER) --episodes=$(EPISODES) --seed=$(SEED)
+
+## Record guided episodes into a LeRobot dataset (appends if it exists):
+## make record SCENARIO=overtake GUIDE=surrogate EPISODES=20 DATASET=datasets/overtake-demos
+GUIDE ?= surrogate
+DATASET ?= datasets/$(SCENARIO)-demos
+record: install
+	$(PY) -m pipeline.record --scenario=$(SCENARIO) --guide=$(GUIDE) --episodes=$(EPISODES) --dataset=$(DATASET) --seed=$(SEED)
+
+## Summarise an MCAP recording log: make mcap-summary LOG=datasets/overtake-demos/logs/<run>.mcap
+mcap-summary: install
+	$(PY) -m pipeline.mcap_log $(LOG)
 
 lint: install
 	$(VENV)/bin/ruff check .

@@ -1,0 +1,112 @@
+"""A scripted stand-in for the human guide: the scenario's expert plus an intervention rule.
+
+Not a person: everything that reports its interventions says "surrogate".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from guides.base import GuideDecision
+from scenarios.base import STATE_FIELDS
+from scenarios.experts import make_expert
+
+
+@dataclass
+class SurrogateConfig:
+    """When the surrogate takes over from the agent, and how human-like it is."""
+
+    ttc_threshold: float = 1.5
+    """Danger: take over when the time to collision falls below this [s]."""
+    lateral_limit: float = 1.6
+    """Danger (overtaking): imminent route-off when |lateral offset| from the lane centre is
+    above this while the expert does not want to change lane here [m]."""
+    heading_limit: float = 0.25
+    """Danger: imminent route-off when |heading error| exceeds this [rad]."""
+    disagreement: float = 0.5
+    """Disagreement: |expert action - agent action| above this counts as disagreeing."""
+    disagreement_steps: int = 3
+    """Take over after this many consecutive disagreeing steps."""
+    reaction_delay: int = 1
+    """Steps between noticing and taking control (a person's reaction time, 0.2 s each)."""
+    min_hold: int = 5
+    """Once in control, keep it for at least this many steps."""
+    action_noise: float = 0.05
+    """Std of Gaussian noise on the surrogate's action (a person is not a controller)."""
+    fatigue: float = 1.0
+    """Willingness to take over is ``fatigue ** episode`` (1.0: never tires)."""
+    seed: int = 0
+    """Seed of the noise and fatigue draws."""
+
+
+class SurrogateHuman:
+    """Expert driver + intervention rule; demonstrates when there is no agent."""
+
+    kind = "surrogate"
+    is_surrogate = True
+
+    def __init__(self, scenario: str, config: SurrogateConfig | None = None) -> None:
+        self.config = config or SurrogateConfig()
+        self.expert = make_expert(scenario)
+        self.rng = np.random.default_rng(self.config.seed)
+        self.reset(0)
+
+    def reset(self, episode: int) -> None:
+        self.expert.reset()
+        self.willing = self.rng.uniform() < self.config.fatigue**episode
+        self._disagreeing = 0
+        self._pending: tuple[int, str] | None = None  # (steps until control, reason)
+        self._held = 0
+        self._in_control_reason: str | None = None
+
+    def _danger(self, env, expert_action: np.ndarray) -> bool:
+        state = env.unwrapped.ego_state()
+        ttc = state[STATE_FIELDS.index("ttc")]
+        heading = abs(state[STATE_FIELDS.index("heading_error")])
+        lateral = abs(state[STATE_FIELDS.index("lateral_offset")])
+        c = self.config
+        steering_scenario = env.unwrapped.ACTION_NAME == "steering"
+        off_route = heading > c.heading_limit or (
+            steering_scenario and lateral > c.lateral_limit and abs(expert_action[0]) < 0.2
+        )
+        return bool(ttc < c.ttc_threshold or off_route)
+
+    def _noisy(self, action: np.ndarray) -> np.ndarray:
+        noise = self.rng.normal(0.0, self.config.action_noise, size=action.shape)
+        return np.clip(action + noise, -1.0, 1.0).astype(np.float32)
+
+    def __call__(self, env, agent_action: np.ndarray | None) -> GuideDecision:
+        expert_action = self.expert(env)
+        if agent_action is None:
+            return GuideDecision(True, self._noisy(expert_action), "demonstration")
+        c = self.config
+        if self._in_control_reason is not None:
+            self._held += 1
+            calm = not self._danger(env, expert_action)
+            agrees = abs(float(expert_action[0] - agent_action[0])) < c.disagreement
+            if self._held >= c.min_hold and calm and agrees:
+                self._in_control_reason = None
+            else:
+                return GuideDecision(True, self._noisy(expert_action), self._in_control_reason)
+        if not self.willing:
+            return GuideDecision(False, expert_action, None)
+        if abs(float(expert_action[0] - agent_action[0])) > c.disagreement:
+            self._disagreeing += 1
+        else:
+            self._disagreeing = 0
+        if self._pending is None:
+            if self._danger(env, expert_action):
+                self._pending = (c.reaction_delay, "danger")
+            elif self._disagreeing >= c.disagreement_steps:
+                self._pending = (c.reaction_delay, "disagreement")
+        if self._pending is not None:
+            steps, reason = self._pending
+            if steps <= 0:
+                self._pending = None
+                self._in_control_reason = reason
+                self._held = 1
+                return GuideDecision(True, self._noisy(expert_action), reason)
+            self._pending = (steps - 1, reason)
+        return GuideDecision(False, expert_action, None)

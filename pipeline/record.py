@@ -1,0 +1,165 @@
+"""Record guided episodes into a LeRobot dataset (v3.0), with an MCAP log beside it.
+
+    python -m pipeline.record --scenario=overtake --guide=surrogate --episodes=20 \
+        --dataset=datasets/overtake-demos
+
+Recording into an existing dataset appends after its episodes; another scenario or other
+features is an error that writes nothing. Every finished episode survives Ctrl-C, SIGTERM and
+SIGKILL (see ``pipeline.dataset``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+import gymnasium as gym
+from tqdm import tqdm
+
+from guides import SurrogateConfig, SurrogateHuman
+from pipeline.dataset import EpisodeWriter, features_for
+from pipeline.mcap_log import McapLog
+from pipeline.rollout import run_episode
+from scenarios import ENV_IDS
+
+GUIDES = ("surrogate", "keyboard", "gamepad")
+
+
+@dataclass
+class RecordConfig:
+    scenario: str = "overtake"
+    """overtake or left_turn."""
+    guide: str = "surrogate"
+    """surrogate (the scripted stand-in; keyboard and gamepad are not in this release)."""
+    episodes: int = 20
+    """Episodes to record."""
+    dataset: str = "datasets/overtake-demos"
+    """Dataset root; created, or appended to."""
+    repo_id: str | None = None
+    """Hub-style id stored in the dataset (default ``local/<folder name>``)."""
+    seed: int = 0
+    """Episode k of the dataset is reset with seed ``seed + k``."""
+    density: float = 1.0
+    """Traffic density (fraction of training traffic)."""
+    surrogate: SurrogateConfig = None  # type: ignore[assignment]
+    """How the surrogate human behaves."""
+
+    def __post_init__(self) -> None:
+        if self.surrogate is None:
+            self.surrogate = SurrogateConfig()
+
+
+def make_guide(config: RecordConfig):
+    if config.guide == "surrogate":
+        return SurrogateHuman(config.scenario, config.surrogate)
+    if config.guide in GUIDES:
+        raise NotImplementedError(f"the {config.guide} guide is not in this release; use surrogate")
+    raise ValueError(f"unknown guide {config.guide!r}; choose one of {list(GUIDES)}")
+
+
+def record(config: RecordConfig) -> dict:
+    if config.scenario not in ENV_IDS:
+        raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
+    guide = make_guide(config)
+    env = gym.make(ENV_IDS[config.scenario], density=config.density)
+    base = env.unwrapped
+    root = Path(config.dataset)
+    repo_id = config.repo_id or f"local/{root.name}"
+    fps = base.config["policy_frequency"]
+    writer = EpisodeWriter(root, repo_id, fps, features_for(base.ACTION_NAME), base.TASK)
+    first = _recorded_episodes(root)
+    run = time.strftime("%Y%m%d-%H%M%S")
+    log_path = root / "logs" / f"{run}.mcap"
+    # lerobot creates the dataset folder itself: until then the log waits beside it
+    log = McapLog(log_path if writer.exists else root.parent / f".{root.name}-{run}.mcap", fps)
+    stats = {"episodes": 0, "success": 0, "interventions": 0, "frames": 0}
+    try:
+        bar = tqdm(range(config.episodes), desc=f"record {config.scenario} ({guide.kind})")
+        for k in bar:
+            episode = first + k
+            frames, summary = run_episode(env, guide, episode, config.seed + episode, log=log)
+            writer.write(frames)
+            if log.path != log_path:
+                log.move_to(log_path)
+            _append_summary(root, summary, guide)
+            stats["episodes"] += 1
+            stats["success"] += int(summary.success)
+            stats["interventions"] += summary.interventions
+            stats["frames"] += len(frames)
+            bar.set_postfix(success=f"{stats['success'] / stats['episodes']:.0%}")
+    finally:
+        log.close()
+        env.close()
+        if (root / "meta" / "info.json").exists():
+            write_card(root, config.scenario, base.TASK)
+    return {**stats, "dataset": str(root), "log": str(log.path)}
+
+
+def _recorded_episodes(root: Path) -> int:
+    info = root / "meta" / "info.json"
+    return json.loads(info.read_text())["total_episodes"] if info.exists() else 0
+
+
+def _append_summary(root: Path, summary, guide) -> None:
+    """Per-episode outcomes in ``meta/pta_episodes.jsonl`` (the dataset card reads them)."""
+    path = root / "meta" / "pta_episodes.jsonl"
+    row = {**summary.__dict__, "guide": guide.kind, "surrogate": guide.is_surrogate}
+    with path.open("a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def write_card(root: Path, scenario: str, task: str) -> None:
+    rows = []
+    path = root / "meta" / "pta_episodes.jsonl"
+    if path.exists():
+        total = _recorded_episodes(root)
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        rows = rows[:total]  # an episode killed before it was written is not in the dataset
+    guides = sorted(
+        {
+            ("surrogate (scripted stand-in, not a person)" if r["surrogate"] else r["guide"])
+            for r in rows
+        }
+    )
+    n = len(rows)
+    success = sum(r["success"] for r in rows) / n if n else 0.0
+    interventions = sum(r["interventions"] for r in rows)
+    card = f"""---
+tags: [LeRobot, pta-rlhg, highway-env, {scenario}]
+---
+# {root.name}
+
+A LeRobotDataset v3.0 recorded by pta-rlhg on highway-env.
+
+- scenario: `{scenario}` ({task})
+- guide: {", ".join(guides) or "none"}
+- episodes: {n}, frames: {sum(r["steps"] for r in rows)}
+- success rate: {success:.0%}
+- interventions: {interventions} ({sum(r["intervened_steps"] for r in rows)} guided steps)
+
+Features: `observation.image` (45x80x3 RGB), `observation.state`, `action`, `next.reward`,
+`next.done`, `complementary_info.is_intervention` (the guide was in control),
+`complementary_info.policy_action` (the agent's proposal; equal to `action` in demonstrations),
+`complementary_info.collision`, `complementary_info.is_success`, `complementary_info.distance`.
+"""
+    tmp = root / "README.md.tmp"
+    tmp.write_text(card)
+    tmp.replace(root / "README.md")
+
+
+def main() -> None:
+    config = draccus.parse(config_class=RecordConfig)
+    result = record(config)
+    print(
+        f"recorded {result['episodes']} episodes ({result['frames']} frames) into "
+        f"{result['dataset']}; guide: {config.guide}"
+        f"{' (a scripted stand-in, not a person)' if config.guide == 'surrogate' else ''}; "
+        f"log: {result['log']}"
+    )
+
+
+if __name__ == "__main__":
+    main()

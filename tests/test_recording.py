@@ -1,0 +1,139 @@
+"""Recording guided episodes into LeRobot datasets, crash safety, and the MCAP log."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+import scenarios
+from guides import SurrogateConfig, SurrogateHuman
+from pipeline.dataset import DatasetError, EpisodeWriter, features_for
+from pipeline.mcap_log import McapLog, summarize
+from pipeline.record import RecordConfig, record
+from pipeline.rollout import run_episode
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+def load(root: Path, **kwargs) -> LeRobotDataset:
+    return LeRobotDataset(f"local/{root.name}", root=root, **kwargs)
+
+
+def test_recorded_dataset_loads_with_every_feature_and_two_frame_stacks(tmp_path):
+    root = tmp_path / "overtake-demos"
+    result = record(RecordConfig(scenario="overtake", episodes=2, dataset=str(root)))
+    dataset = load(root)
+    assert dataset.meta.total_episodes == 2 and len(dataset) == result["frames"]
+    item = dataset[5]
+    assert item["observation.image"].shape == (3, 45, 80)
+    for key, dtype in features_for("steering").items():
+        assert key in item
+        assert dataset.meta.features[key]["dtype"] == dtype["dtype"]
+    assert item["complementary_info.is_intervention"].dtype.is_floating_point is False
+    fps = dataset.meta.fps
+    stacked = load(root, delta_timestamps={"observation.image": [-1 / fps, 0.0]})
+    first = stacked[0]
+    assert first["observation.image"].shape == (2, 3, 45, 80)
+    assert first["observation.image_is_pad"].tolist() == [True, False]
+    np.testing.assert_array_equal(first["observation.image"][0], first["observation.image"][1])
+    later = stacked[4]
+    np.testing.assert_array_equal(later["observation.image"][0], dataset[3]["observation.image"])
+    card = (root / "README.md").read_text()
+    assert "surrogate" in card and "episodes: 2" in card
+
+
+def test_intervention_flags_and_policy_actions_round_trip_exactly(tmp_path):
+    env = gym.make(scenarios.ENV_IDS["overtake"])
+    guide = SurrogateHuman("overtake", SurrogateConfig(disagreement_steps=1))
+    swerving = lambda obs: np.array([0.9], np.float32)  # noqa: E731 - an agent that drifts right
+    frames, summary = run_episode(env, guide, 0, seed=4, agent=swerving)
+    assert summary.interventions >= 1
+    root = tmp_path / "guided"
+    writer = EpisodeWriter(root, "local/guided", 5, features_for("steering"), env.unwrapped.TASK)
+    writer.write(frames)
+    dataset = load(root)
+    flags = np.array(
+        [dataset[i]["complementary_info.is_intervention"].item() for i in range(len(dataset))]
+    )
+    proposed = np.array(
+        [dataset[i]["complementary_info.policy_action"].item() for i in range(len(dataset))]
+    )
+    executed = np.array([dataset[i]["action"].item() for i in range(len(dataset))])
+    np.testing.assert_array_equal(flags, [f.is_intervention for f in frames])
+    np.testing.assert_array_equal(proposed, np.float32(0.9))
+    np.testing.assert_array_equal(executed, np.concatenate([f.action for f in frames]))
+    assert flags.any() and not flags.all()
+
+
+def test_append_and_schema_mismatch(tmp_path):
+    root = tmp_path / "demos"
+    record(RecordConfig(scenario="overtake", episodes=1, dataset=str(root)))
+    record(RecordConfig(scenario="overtake", episodes=1, dataset=str(root)))
+    dataset = load(root)
+    assert dataset.meta.total_episodes == 2
+    assert sorted(set(int(e) for e in dataset.hf_dataset["episode_index"])) == [0, 1]
+    before = sorted((p.relative_to(root), p.stat().st_size) for p in root.rglob("*") if p.is_file())
+    with pytest.raises(DatasetError, match="action|scenario"):
+        record(RecordConfig(scenario="left_turn", episodes=1, dataset=str(root)))
+    after = sorted((p.relative_to(root), p.stat().st_size) for p in root.rglob("*") if p.is_file())
+    assert before == after, "a refused recording writes nothing"
+
+
+def test_sigkill_mid_episode_keeps_every_finished_episode(tmp_path):
+    root = tmp_path / "killed"
+    command = [
+        sys.executable,
+        "-m",
+        "pipeline.record",
+        "--scenario=overtake",
+        "--episodes=50",
+        f"--dataset={root}",
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    info = root / "meta" / "info.json"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if info.exists() and json.loads(info.read_text())["total_episodes"] >= 2:
+            break
+        time.sleep(0.05)
+    time.sleep(0.3)  # into the next episode
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    dataset = load(root)
+    finished = dataset.meta.total_episodes
+    assert finished >= 2
+    lengths = [int(e["length"]) for e in dataset.meta.episodes]
+    assert sum(lengths) == len(dataset)
+    record(RecordConfig(scenario="overtake", episodes=1, dataset=str(root)))
+    assert load(root).meta.total_episodes == finished + 1
+
+
+def test_mcap_summary_matches_the_dataset(tmp_path):
+    root = tmp_path / "logged"
+    env = gym.make(scenarios.ENV_IDS["overtake"])
+    guide = SurrogateHuman("overtake", SurrogateConfig(disagreement_steps=1))
+    log = McapLog(tmp_path / "run.mcap", fps=5)
+    writer = EpisodeWriter(root, "local/logged", 5, features_for("steering"), env.unwrapped.TASK)
+    agent = lambda obs: np.array([0.9 if obs["state"][6] < 40 else 0.0], np.float32)  # noqa: E731
+    for episode in range(2):
+        frames, _ = run_episode(env, guide, episode, seed=10 + episode, agent=agent, log=log)
+        writer.write(frames)
+    log.close()
+    dataset = load(root)
+    flags = np.array(dataset.hf_dataset["complementary_info.is_intervention"]).reshape(-1)
+    episodes = np.array(dataset.hf_dataset["episode_index"]).reshape(-1)
+    starts = 0
+    for e in np.unique(episodes):
+        f = flags[episodes == e].astype(int)
+        starts += int(f[0]) + int(np.sum(np.diff(f) == 1))
+    summary = summarize(tmp_path / "run.mcap")
+    assert summary["episodes"] == 2
+    assert summary["interventions"] == starts > 0
