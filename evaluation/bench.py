@@ -141,9 +141,49 @@ def bench_simulators(config: BenchConfig) -> list[dict]:
     return rows
 
 
+def bench_recording(config: BenchConfig, episodes: int = 4) -> dict:
+    """Frames/s of surrogate-guided overtaking with and without writing dataset + MCAP log."""
+    import tempfile
+
+    from guides import SurrogateHuman
+    from pipeline.dataset import EpisodeWriter, features_for
+    from pipeline.mcap_log import McapLog
+    from pipeline.rollout import run_episode
+
+    env = gym.make(scenarios.ENV_IDS["overtake"])
+    bare, writing = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for repeat in range(config.repeats):
+            seeds = [config.seed + 100 * repeat + k for k in range(episodes)]
+            guide = SurrogateHuman("overtake")
+            start, frames = time.perf_counter(), 0
+            for k, seed in enumerate(seeds):
+                frames += len(run_episode(env, guide, k, seed)[0])
+            bare.append(frames / (time.perf_counter() - start))
+            root = Path(tmp) / f"run{repeat}"
+            writer = EpisodeWriter(root, "local/bench", 5, features_for("steering"), "bench")
+            log = McapLog(Path(tmp) / f"run{repeat}.mcap", 5)
+            guide = SurrogateHuman("overtake")
+            start, frames = time.perf_counter(), 0
+            for k, seed in enumerate(seeds):
+                recorded, _ = run_episode(env, guide, k, seed, log=log)
+                writer.write(recorded)
+                frames += len(recorded)
+            log.close()
+            writing.append(frames / (time.perf_counter() - start))
+    return {
+        "bare_frames_per_s": statistics.median(bare),
+        "recording_frames_per_s": statistics.median(writing),
+        "slowdown": 1.0 - statistics.median(writing) / statistics.median(bare),
+        "episodes": episodes,
+        "repeats": config.repeats,
+    }
+
+
 def main() -> None:
     config = draccus.parse(config_class=BenchConfig)
     rows = bench_simulators(config)
+    recording = bench_recording(config)
     print(f"simulator throughput, zero action, median of {config.repeats} x {config.steps} steps")
     print(
         "| scenario | ours [steps/s] | raw highway-env [steps/s] | overhead | resets/s ours / raw |"
@@ -155,10 +195,16 @@ def main() -> None:
             f"{row['raw_highway_env_steps_per_s']:.1f} | {row['overhead']:+.1%} | "
             f"{row['ours_resets_per_s']:.1f} / {row['raw_highway_env_resets_per_s']:.1f} |"
         )
+    print(
+        f"\nrecording (overtake, surrogate guide, median of {config.repeats} x "
+        f"{recording['episodes']} episodes): {recording['bare_frames_per_s']:.1f} frames/s bare, "
+        f"{recording['recording_frames_per_s']:.1f} frames/s writing LeRobot dataset + MCAP "
+        f"({recording['slowdown']:.1%} slower)"
+    )
     if config.json:
         path = Path(config.json)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(rows, indent=2) + "\n")
+        path.write_text(json.dumps({"simulator": rows, "recording": recording}, indent=2) + "\n")
 
 
 if __name__ == "__main__":
