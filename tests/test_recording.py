@@ -1,7 +1,6 @@
 """Recording guided episodes into LeRobot datasets, crash safety, and the MCAP log."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -19,8 +18,6 @@ from pipeline.dataset import DatasetError, EpisodeWriter, features_for
 from pipeline.mcap_log import McapLog, summarize
 from pipeline.record import RecordConfig, record
 from pipeline.rollout import run_episode
-
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def load(root: Path, **kwargs) -> LeRobotDataset:
