@@ -11,6 +11,7 @@ SIGKILL (see ``pipeline.dataset``).
 from __future__ import annotations
 
 import json
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,6 +77,7 @@ def record(config: RecordConfig) -> dict:
     # lerobot creates the dataset folder itself: until then the log waits beside it
     log = McapLog(log_path if writer.exists else root.parent / f".{root.name}-{run}.mcap", fps)
     stats = {"episodes": 0, "success": 0, "interventions": 0, "frames": 0}
+    previous_sigterm = signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         bar = tqdm(range(config.episodes), desc=f"record {config.scenario} ({guide.kind})")
         for k in bar:
@@ -91,11 +93,16 @@ def record(config: RecordConfig) -> dict:
             stats["frames"] += len(frames)
             bar.set_postfix(success=f"{stats['success'] / stats['episodes']:.0%}")
     finally:
+        signal.signal(signal.SIGTERM, previous_sigterm)
         log.close()
         env.close()
         if (root / "meta" / "info.json").exists():
             write_card(root, config.scenario, base.TASK)
     return {**stats, "dataset": str(root), "log": str(log.path)}
+
+
+def _exit_on_sigterm(signum, frame) -> None:
+    raise SystemExit(128 + signum)  # unwinds through ``finally`` like Ctrl-C: the log is closed
 
 
 def _recorded_episodes(root: Path) -> int:

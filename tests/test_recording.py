@@ -84,7 +84,8 @@ def test_append_and_schema_mismatch(tmp_path):
     assert before == after, "a refused recording writes nothing"
 
 
-def test_sigkill_mid_episode_keeps_every_finished_episode(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
+def test_killed_mid_episode_keeps_every_finished_episode(tmp_path, signum):
     root = tmp_path / "killed"
     command = [
         sys.executable,
@@ -102,7 +103,7 @@ def test_sigkill_mid_episode_keeps_every_finished_episode(tmp_path):
             break
         time.sleep(0.05)
     time.sleep(0.3)  # into the next episode
-    process.send_signal(signal.SIGKILL)
+    process.send_signal(signum)
     process.wait()
     dataset = load(root)
     finished = dataset.meta.total_episodes
