@@ -25,6 +25,9 @@ class SurrogateConfig:
     above this while the expert does not want to change lane here [m]."""
     heading_limit: float = 0.25
     """Danger: imminent route-off when |heading error| exceeds this [rad]."""
+    danger_disagreement: float = 0.2
+    """In danger, take over only if the agent's action is this far from the expert's (a person
+    does not grab the wheel while the agent is already doing the right thing)."""
     disagreement: float = 0.5
     """Disagreement: |expert action - agent action| above this counts as disagreeing."""
     disagreement_steps: int = 3
@@ -92,12 +95,10 @@ class SurrogateHuman:
                 return GuideDecision(True, self._noisy(expert_action), self._in_control_reason)
         if not self.willing:
             return GuideDecision(False, expert_action, None)
-        if abs(float(expert_action[0] - agent_action[0])) > c.disagreement:
-            self._disagreeing += 1
-        else:
-            self._disagreeing = 0
+        gap = abs(float(expert_action[0] - agent_action[0]))
+        self._disagreeing = self._disagreeing + 1 if gap > c.disagreement else 0
         if self._pending is None:
-            if self._danger(env, expert_action):
+            if gap > c.danger_disagreement and self._danger(env, expert_action):
                 self._pending = (c.reaction_delay, "danger")
             elif self._disagreeing >= c.disagreement_steps:
                 self._pending = (c.reaction_delay, "disagreement")

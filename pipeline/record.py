@@ -21,6 +21,8 @@ import gymnasium as gym
 from tqdm import tqdm
 
 from guides import SurrogateConfig, SurrogateHuman
+from guides.gamepad import GamepadGuide
+from guides.keyboard import KeyboardGuide
 from pipeline.dataset import EpisodeWriter, features_for
 from pipeline.mcap_log import McapLog
 from pipeline.rollout import run_episode
@@ -34,7 +36,7 @@ class RecordConfig:
     scenario: str = "overtake"
     """overtake or left_turn."""
     guide: str = "surrogate"
-    """surrogate (the scripted stand-in; keyboard and gamepad are not in this release)."""
+    """surrogate (a scripted stand-in), keyboard or gamepad (a person, in a pygame window)."""
     episodes: int = 20
     """Episodes to record."""
     dataset: str = "datasets/overtake-demos"
@@ -45,6 +47,8 @@ class RecordConfig:
     """Episode k of the dataset is reset with seed ``seed + k``."""
     density: float = 1.0
     """Traffic density (fraction of training traffic)."""
+    gamepad_profile: str = "gamepad"
+    """Axis mapping of the gamepad guide: gamepad or g29 (Logitech G29 wheel and pedals)."""
     surrogate: SurrogateConfig = None  # type: ignore[assignment]
     """How the surrogate human behaves."""
 
@@ -56,8 +60,11 @@ class RecordConfig:
 def make_guide(config: RecordConfig):
     if config.guide == "surrogate":
         return SurrogateHuman(config.scenario, config.surrogate)
-    if config.guide in GUIDES:
-        raise NotImplementedError(f"the {config.guide} guide is not in this release; use surrogate")
+    action_name = "steering" if config.scenario == "overtake" else "pedal"
+    if config.guide == "keyboard":
+        return KeyboardGuide(action_name)
+    if config.guide == "gamepad":
+        return GamepadGuide(action_name, config.gamepad_profile)
     raise ValueError(f"unknown guide {config.guide!r}; choose one of {list(GUIDES)}")
 
 
