@@ -10,7 +10,7 @@ SEED ?= 0
 SCENARIO ?= overtake
 DRIVER ?= expert
 
-.PHONY: install demo test lint bench drive scenario-table record mcap-summary clean
+.PHONY: install demo test lint bench drive scenario-table record mcap-summary push pull clean
 
 install: $(STAMP)
 
@@ -39,6 +39,14 @@ record: install
 ## Summarise an MCAP recording log: make mcap-summary LOG=datasets/overtake-demos/logs/<run>.mcap
 mcap-summary: install
 	$(PY) -m pipeline.mcap_log $(LOG)
+
+## Share a dataset on the Hugging Face Hub, or bring one into datasets/:
+## make push DATASET=datasets/overtake-demos REPO_ID=user/name   make pull REPO_ID=user/name DATASET=datasets/name
+push: install
+	$(PY) -m pipeline.hub --command=push --dataset=$(DATASET) --repo_id=$(REPO_ID)
+
+pull: install
+	$(PY) -m pipeline.hub --command=pull --dataset=$(DATASET) --repo_id=$(REPO_ID)
 
 lint: install
 	$(VENV)/bin/ruff check .
