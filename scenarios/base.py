@@ -262,6 +262,7 @@ class DrivingScenario(AbstractEnv):
             "comfort": -self._comfort_penalty(),
         }
 
+    # highway-env's abstract hooks, for code that calls them directly; ``step`` above does not.
     def _reward(self, action) -> float:
         return float(sum(self._terms.values()))
 
