@@ -6,6 +6,14 @@ import numpy as np
 import pygame
 
 
+def input_events():
+    """The pending pygame events; closing the window stops the recording like Ctrl-C."""
+    for event in pygame.event.get():
+        if event.type == pygame.QUIT:
+            raise KeyboardInterrupt("the guide window was closed")
+        yield event
+
+
 class GuideWindow:
     SCALE = 8
 

@@ -15,7 +15,7 @@ import numpy as np
 import pygame
 
 from guides.base import GuideDecision
-from guides.display import GuideWindow
+from guides.display import GuideWindow, input_events
 
 
 @dataclass
@@ -89,9 +89,7 @@ class GamepadGuide:
         self.interventions = 0
 
     def _poll(self) -> None:
-        for event in pygame.event.get():
-            if event.type == pygame.QUIT:
-                raise KeyboardInterrupt("the guide window was closed")
+        for event in input_events():
             if event.type == pygame.JOYAXISMOTION:
                 self.axes[event.axis] = float(event.value)
             elif event.type in (pygame.JOYBUTTONDOWN, pygame.JOYBUTTONUP):

@@ -12,7 +12,7 @@ import numpy as np
 import pygame
 
 from guides.base import GuideDecision
-from guides.display import GuideWindow
+from guides.display import GuideWindow, input_events
 
 
 class KeyboardGuide:
@@ -41,9 +41,7 @@ class KeyboardGuide:
         self.interventions = 0
 
     def _poll(self) -> None:
-        for event in pygame.event.get():
-            if event.type == pygame.QUIT:
-                raise KeyboardInterrupt("the guide window was closed")
+        for event in input_events():
             if event.type == pygame.KEYDOWN and event.key in self.keys:
                 self.held.add(event.key)
             elif event.type == pygame.KEYUP:
