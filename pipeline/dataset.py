@@ -5,8 +5,8 @@ through lerobot's own writer: reopen the dataset, ``add_frame`` x N, ``save_epis
 ``finalize``. lerobot starts a new parquet file on every reopen, so a finished episode's files
 are never touched again; a process killed mid-episode leaves the disk as it was. The short write
 itself rewrites ``meta/info.json``, ``meta/stats.json`` and ``meta/tasks.parquet``; they are
-copied to ``meta/.last_good/`` first, and :func:`open_dataset` restores them (and drops the
-half-written episode's files) if a write was cut off.
+copied to ``meta/.last_good/`` with the list of parquet files first, and :func:`open_dataset`
+restores them (and drops any parquet file not on the list) if a write was cut off.
 """
 
 from __future__ import annotations
@@ -92,7 +92,16 @@ class Frame:
         }
 
 
+def _parquet_files(root: Path) -> list[str]:
+    return sorted(
+        str(p.relative_to(root))
+        for folder in ("data", "meta/episodes")
+        for p in (root / folder).glob("chunk-*/file-*.parquet")
+    )
+
+
 def _backup_meta(root: Path) -> None:
+    """Keep the metadata and the list of parquet files of the dataset as it is now."""
     backup = root / "meta" / BACKUP
     backup.mkdir(exist_ok=True)
     for name in META_FILES:
@@ -101,27 +110,27 @@ def _backup_meta(root: Path) -> None:
             tmp = backup / (name + ".tmp")
             shutil.copy2(source, tmp)
             tmp.replace(backup / name)
+    tmp = backup / "files.json.tmp"
+    tmp.write_text(json.dumps(_parquet_files(root)))
+    tmp.replace(backup / "files.json")
 
 
-def _repair(root: Path) -> None:
-    """Undo an episode write that was cut off: restore the metadata, drop orphan files."""
-    backup = root / "meta" / BACKUP
+def _load_or_repair(root: Path, repo_id: str) -> LeRobotDataset:
+    """Load the dataset; if an episode write was cut off, restore the last good state first:
+    its metadata, and no parquet file it did not list."""
     try:
-        info = json.loads((root / "meta" / "info.json").read_text())
-        LeRobotDataset(info.get("repo_id", "local/dataset"), root=root)
-        return
+        return LeRobotDataset(repo_id, root=root)
     except Exception:  # noqa: BLE001 - any unreadable state is repaired from the backup
-        if not backup.exists():
+        backup = root / "meta" / BACKUP
+        if not (backup / "files.json").exists():
             raise
     for name in META_FILES:
         if (backup / name).exists():
             shutil.copy2(backup / name, root / "meta" / name)
-    info = json.loads((root / "meta" / "info.json").read_text())
-    episodes = info["total_episodes"]
-    for folder in ("data", "meta/episodes"):
-        files = sorted((root / folder).glob("chunk-*/file-*.parquet"))
-        for extra in files[episodes:]:
-            extra.unlink()
+    good = set(json.loads((backup / "files.json").read_text()))
+    for orphan in set(_parquet_files(root)) - good:
+        (root / orphan).unlink()
+    return LeRobotDataset(repo_id, root=root)
 
 
 def open_dataset(
@@ -137,8 +146,7 @@ def open_dataset(
         if root.exists() and any(root.iterdir()):
             raise DatasetError(f"{root} exists but is not a LeRobot dataset; choose another path")
         return None
-    _repair(root)
-    dataset = LeRobotDataset(repo_id, root=root)
+    dataset = _load_or_repair(root, repo_id)
     theirs = {k: (v["dtype"], tuple(v["shape"])) for k, v in dataset.meta.features.items()}
     ours = {k: (v["dtype"], tuple(v["shape"])) for k, v in features.items()}
     missing = {k: v for k, v in ours.items() if theirs.get(k) != v}

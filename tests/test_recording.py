@@ -135,3 +135,16 @@ def test_mcap_summary_matches_the_dataset(tmp_path):
     summary = summarize(tmp_path / "run.mcap")
     assert summary["episodes"] == 2
     assert summary["interventions"] == starts > 0
+
+
+def test_a_write_cut_off_is_repaired_on_the_next_open(tmp_path):
+    root = tmp_path / "cut"
+    record(RecordConfig(scenario="overtake", episodes=2, dataset=str(root)))
+    frames = len(load(root))
+    orphan = root / "data" / "chunk-000" / "file-009.parquet"
+    orphan.write_bytes(b"PAR1 half a file")  # what a killed writer leaves: no footer
+    (root / "meta" / "info.json").write_text("{")  # and metadata cut mid-write
+    record(RecordConfig(scenario="overtake", episodes=1, dataset=str(root)))
+    dataset = load(root)
+    assert dataset.meta.total_episodes == 3 and len(dataset) > frames
+    assert not orphan.exists()
