@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
@@ -49,12 +49,8 @@ class RecordConfig:
     """Traffic density (fraction of training traffic)."""
     gamepad_profile: str = "gamepad"
     """Axis mapping of the gamepad guide: gamepad or g29 (Logitech G29 wheel and pedals)."""
-    surrogate: SurrogateConfig = None  # type: ignore[assignment]
+    surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     """How the surrogate human behaves."""
-
-    def __post_init__(self) -> None:
-        if self.surrogate is None:
-            self.surrogate = SurrogateConfig()
 
 
 def make_guide(config: RecordConfig):
