@@ -141,17 +141,20 @@ def bench_simulators(config: BenchConfig) -> list[dict]:
     return rows
 
 
-def bench_recording(config: BenchConfig, episodes: int = 4) -> dict:
-    """Frames/s of surrogate-guided overtaking with and without writing dataset + MCAP log."""
+def bench_recording(config: BenchConfig, episodes: int = 20) -> dict:
+    """Frames/s of surrogate-guided overtaking, bare and while writing the LeRobot dataset + MCAP
+    log, interleaved; "recording" counts until the last episode is in the dataset (the writer
+    process drained), "while driving" until the last episode was handed to the writer."""
     import tempfile
 
     from guides import SurrogateHuman
-    from pipeline.dataset import EpisodeWriter, features_for
+    from pipeline.dataset import features_for
     from pipeline.mcap_log import McapLog
     from pipeline.rollout import run_episode
+    from pipeline.writer import EpisodeWriter
 
     env = gym.make(scenarios.ENV_IDS["overtake"])
-    bare, writing = [], []
+    bare, driving, recording = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for repeat in range(config.repeats):
             seeds = [config.seed + 100 * repeat + k for k in range(episodes)]
@@ -161,20 +164,24 @@ def bench_recording(config: BenchConfig, episodes: int = 4) -> dict:
                 frames += len(run_episode(env, guide, k, seed)[0])
             bare.append(frames / (time.perf_counter() - start))
             root = Path(tmp) / f"run{repeat}"
-            writer = EpisodeWriter(root, "local/bench", 5, features_for("steering"), "bench")
-            log = McapLog(Path(tmp) / f"run{repeat}.mcap", 5)
             guide = SurrogateHuman("overtake")
             start, frames = time.perf_counter(), 0
+            log = McapLog(Path(tmp) / f"run{repeat}.mcap", 5)
+            writer = EpisodeWriter(root, "local/bench", 5, features_for("steering"), "bench")
             for k, seed in enumerate(seeds):
                 recorded, _ = run_episode(env, guide, k, seed, log=log)
                 writer.write(recorded)
                 frames += len(recorded)
             log.close()
-            writing.append(frames / (time.perf_counter() - start))
+            driving.append(frames / (time.perf_counter() - start))
+            writer.close()
+            recording.append(frames / (time.perf_counter() - start))
     return {
         "bare_frames_per_s": statistics.median(bare),
-        "recording_frames_per_s": statistics.median(writing),
-        "slowdown": 1.0 - statistics.median(writing) / statistics.median(bare),
+        "driving_frames_per_s": statistics.median(driving),
+        "recording_frames_per_s": statistics.median(recording),
+        "slowdown": 1.0 - statistics.median(recording) / statistics.median(bare),
+        "slowdown_while_driving": 1.0 - statistics.median(driving) / statistics.median(bare),
         "episodes": episodes,
         "repeats": config.repeats,
     }
@@ -198,8 +205,10 @@ def main() -> None:
     print(
         f"\nrecording (overtake, surrogate guide, median of {config.repeats} x "
         f"{recording['episodes']} episodes): {recording['bare_frames_per_s']:.1f} frames/s bare, "
-        f"{recording['recording_frames_per_s']:.1f} frames/s writing LeRobot dataset + MCAP "
-        f"({recording['slowdown']:.1%} slower)"
+        f"{recording['recording_frames_per_s']:.1f} frames/s recording into a LeRobot dataset + "
+        f"MCAP log, last episode on disk ({recording['slowdown']:.1%} slower); "
+        f"{recording['driving_frames_per_s']:.1f} frames/s while driving "
+        f"({recording['slowdown_while_driving']:.1%} slower)"
     )
     if config.json:
         path = Path(config.json)

@@ -1,12 +1,12 @@
 """The project's LeRobot dataset (v3.0): schema, opening for append, crash-safe episode writes.
 
-Crash safety. An episode is buffered in memory while it is driven and written only when it ends,
-through lerobot's own writer: reopen the dataset, ``add_frame`` x N, ``save_episode``,
-``finalize``. lerobot starts a new parquet file on every reopen, so a finished episode's files
-are never touched again; a process killed mid-episode leaves the disk as it was. The short write
-itself rewrites ``meta/info.json``, ``meta/stats.json`` and ``meta/tasks.parquet``; they are
-copied to ``meta/.last_good/`` with the list of parquet files first, and :func:`open_dataset`
-restores them (and drops any parquet file not on the list) if a write was cut off.
+Crash safety. Episodes are written whole, through lerobot's own writer: reopen the dataset,
+``add_frame`` x N and ``save_episode`` per episode, ``finalize``. lerobot starts new parquet files
+on every reopen, so a finished episode's files are never touched again. The write itself rewrites
+``meta/info.json``, ``meta/stats.json`` and ``meta/tasks.parquet``; they are copied to
+``meta/.last_good/`` with the list of parquet files first, and :func:`open_dataset` restores them
+(and drops any parquet file not on the list) if a write was cut off. ``pipeline.writer`` runs
+these writes in a background process behind a journal, so the simulator never waits for them.
 """
 
 from __future__ import annotations
@@ -165,27 +165,66 @@ def open_dataset(
     return dataset
 
 
-class EpisodeWriter:
-    """Appends whole episodes to a LeRobot dataset, creating it on the first one."""
+COLUMNS = {
+    "image": np.uint8,
+    "state": np.float32,
+    "action": np.float32,
+    "reward": np.float32,
+    "done": bool,
+    "is_intervention": bool,
+    "policy_action": np.float32,
+    "collision": bool,
+    "is_success": bool,
+    "distance": np.float32,
+}
 
-    def __init__(self, root: Path, repo_id: str, fps: int, features: dict, task: str) -> None:
-        self.root, self.repo_id, self.fps = Path(root), repo_id, fps
-        self.features, self.task = features, task
-        self.exists = open_dataset(self.root, repo_id, fps, features, task) is not None
 
-    def write(self, frames: list[Frame]) -> None:
-        if not frames:
-            return
-        if self.exists:
-            _backup_meta(self.root)
-            dataset = LeRobotDataset(self.repo_id, root=self.root)
-        else:
-            dataset = LeRobotDataset.create(
-                self.repo_id, self.fps, features=self.features, root=self.root, use_videos=False
-            )
+def episode_columns(frames: list[Frame]) -> dict[str, np.ndarray]:
+    """One episode as column arrays (the journal's on-disk form)."""
+    return {
+        name: np.stack([np.asarray(getattr(f, name), dtype).reshape(-1) for f in frames])
+        if name not in ("image", "state")
+        else np.stack([np.asarray(getattr(f, name), dtype) for f in frames])
+        for name, dtype in COLUMNS.items()
+    }
+
+
+def frames_from_columns(columns: dict[str, np.ndarray]) -> list[Frame]:
+    n = len(columns["image"])
+    scalars = ("reward", "done", "is_intervention", "collision", "is_success", "distance")
+    return [
+        Frame(
+            image=columns["image"][i],
+            state=columns["state"][i],
+            action=columns["action"][i],
+            policy_action=columns["policy_action"][i],
+            **{k: columns[k][i].item() for k in scalars},
+        )
+        for i in range(n)
+    ]
+
+
+def append_episodes(
+    root: Path, repo_id: str, fps: int, features: dict, task: str, episodes: list[list[Frame]]
+) -> None:
+    """Append whole episodes with lerobot's writer in one reopen; the disk is backed up before
+    and after, so a write cut off anywhere is undone by the next :func:`open_dataset`."""
+    root = Path(root)
+    if (root / "meta" / "info.json").exists():
+        _backup_meta(root)
+        dataset = LeRobotDataset(repo_id, root=root)
+    else:
+        dataset = LeRobotDataset.create(
+            repo_id, fps, features=features, root=root, use_videos=False
+        )
+    for frames in episodes:
         for frame in frames:
-            dataset.add_frame(frame.as_lerobot(self.task))
+            dataset.add_frame(frame.as_lerobot(task))
         dataset.save_episode()
-        dataset.finalize()
-        _backup_meta(self.root)
-        self.exists = True
+    dataset.finalize()
+    _backup_meta(root)
+
+
+def total_episodes(root: Path) -> int:
+    info = Path(root) / "meta" / "info.json"
+    return json.loads(info.read_text())["total_episodes"] if info.exists() else 0

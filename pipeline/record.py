@@ -23,9 +23,10 @@ from tqdm import tqdm
 from guides import SurrogateConfig, SurrogateHuman
 from guides.gamepad import GamepadGuide
 from guides.keyboard import KeyboardGuide
-from pipeline.dataset import EpisodeWriter, features_for
+from pipeline.dataset import features_for, total_episodes
 from pipeline.mcap_log import McapLog
 from pipeline.rollout import run_episode
+from pipeline.writer import EpisodeWriter
 from scenarios import ENV_IDS
 
 GUIDES = ("surrogate", "keyboard", "gamepad")
@@ -74,7 +75,7 @@ def record(config: RecordConfig) -> dict:
     repo_id = config.repo_id or f"local/{root.name}"
     fps = base.config["policy_frequency"]
     writer = EpisodeWriter(root, repo_id, fps, features_for(base.ACTION_NAME), base.TASK)
-    first = _recorded_episodes(root)
+    first = writer.next_episode
     run = time.strftime("%Y%m%d-%H%M%S")
     log_path = root / "logs" / f"{run}.mcap"
     # lerobot creates the dataset folder itself: until then the log waits beside it
@@ -86,19 +87,23 @@ def record(config: RecordConfig) -> dict:
         for k in bar:
             episode = first + k
             frames, summary = run_episode(env, guide, episode, config.seed + episode, log=log)
-            writer.write(frames)
-            if log.path != log_path:
+            writer.write(
+                frames, {**summary.__dict__, "guide": guide.kind, "surrogate": guide.is_surrogate}
+            )
+            if log.path != log_path and writer.exists:
                 log.move_to(log_path)
-            _append_summary(root, summary, guide)
             stats["episodes"] += 1
             stats["success"] += int(summary.success)
             stats["interventions"] += summary.interventions
             stats["frames"] += len(frames)
             bar.set_postfix(success=f"{stats['success'] / stats['episodes']:.0%}")
     finally:
-        signal.signal(signal.SIGTERM, previous_sigterm)
         log.close()
         env.close()
+        writer.close()  # waits for the episodes still being written
+        signal.signal(signal.SIGTERM, previous_sigterm)
+        if log.path != log_path and writer.exists:
+            log.move_to(log_path)
         if (root / "meta" / "info.json").exists():
             write_card(root, config.scenario, base.TASK)
     return {**stats, "dataset": str(root), "log": str(log.path)}
@@ -108,26 +113,17 @@ def _exit_on_sigterm(signum, frame) -> None:
     raise SystemExit(128 + signum)  # unwinds through ``finally`` like Ctrl-C: the log is closed
 
 
-def _recorded_episodes(root: Path) -> int:
-    info = root / "meta" / "info.json"
-    return json.loads(info.read_text())["total_episodes"] if info.exists() else 0
-
-
-def _append_summary(root: Path, summary, guide) -> None:
-    """Per-episode outcomes in ``meta/pta_episodes.jsonl`` (the dataset card reads them)."""
-    path = root / "meta" / "pta_episodes.jsonl"
-    row = {**summary.__dict__, "guide": guide.kind, "surrogate": guide.is_surrogate}
-    with path.open("a") as f:
-        f.write(json.dumps(row) + "\n")
-
-
 def write_card(root: Path, scenario: str, task: str) -> None:
     rows = []
     path = root / "meta" / "pta_episodes.jsonl"
     if path.exists():
-        total = _recorded_episodes(root)
-        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-        rows = rows[:total]  # an episode killed before it was written is not in the dataset
+        total = total_episodes(root)
+        by_index = {}
+        for line in path.read_text().splitlines():
+            if line.strip():
+                row = json.loads(line)
+                by_index[row["index"]] = row  # a replayed journal may repeat a row
+        rows = [by_index[i] for i in sorted(by_index) if i < total]
     guides = sorted(
         {
             ("surrogate (scripted stand-in, not a person)" if r["surrogate"] else r["guide"])

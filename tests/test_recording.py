@@ -1,6 +1,7 @@
 """Recording guided episodes into LeRobot datasets, crash safety, and the MCAP log."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -14,10 +15,11 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import scenarios
 from guides import SurrogateConfig, SurrogateHuman
-from pipeline.dataset import DatasetError, EpisodeWriter, features_for
+from pipeline.dataset import DatasetError, episode_columns, features_for, total_episodes
 from pipeline.mcap_log import McapLog, summarize
 from pipeline.record import RecordConfig, record
 from pipeline.rollout import run_episode
+from pipeline.writer import EpisodeWriter, journal_dir, wait_for_writer
 
 
 def load(root: Path, **kwargs) -> LeRobotDataset:
@@ -54,8 +56,8 @@ def test_intervention_flags_and_policy_actions_round_trip_exactly(tmp_path):
     frames, summary = run_episode(env, guide, 0, seed=4, agent=swerving)
     assert summary.interventions >= 1
     root = tmp_path / "guided"
-    writer = EpisodeWriter(root, "local/guided", 5, features_for("steering"), env.unwrapped.TASK)
-    writer.write(frames)
+    with EpisodeWriter(root, "local/guided", 5, features_for("steering"), env.unwrapped.TASK) as w:
+        w.write(frames)
     dataset = load(root)
     flags = np.array(
         [dataset[i]["complementary_info.is_intervention"].item() for i in range(len(dataset))]
@@ -105,6 +107,7 @@ def test_killed_mid_episode_keeps_every_finished_episode(tmp_path, signum):
     time.sleep(0.3)  # into the next episode
     process.send_signal(signum)
     process.wait()
+    wait_for_writer(root)  # after a SIGKILL the orphaned writer process finishes the journal
     dataset = load(root)
     finished = dataset.meta.total_episodes
     assert finished >= 2
@@ -125,6 +128,7 @@ def test_mcap_summary_matches_the_dataset(tmp_path):
         frames, _ = run_episode(env, guide, episode, seed=10 + episode, agent=agent, log=log)
         writer.write(frames)
     log.close()
+    writer.close()
     dataset = load(root)
     flags = np.array(dataset.hf_dataset["complementary_info.is_intervention"]).reshape(-1)
     episodes = np.array(dataset.hf_dataset["episode_index"]).reshape(-1)
@@ -148,3 +152,53 @@ def test_a_write_cut_off_is_repaired_on_the_next_open(tmp_path):
     dataset = load(root)
     assert dataset.meta.total_episodes == 3 and len(dataset) > frames
     assert not orphan.exists()
+
+
+def test_both_processes_killed_the_journal_is_replayed_once(tmp_path):
+    root = tmp_path / "group-killed"
+    command = [sys.executable, "-m", "pipeline.record", "--episodes=50", f"--dataset={root}"]
+    process = subprocess.Popen(
+        command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    journal = journal_dir(root)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(journal.glob("episode_*.npz"))) < 3:
+        time.sleep(0.02)
+    os.killpg(process.pid, signal.SIGKILL)  # recorder and writer process together
+    process.wait()
+    on_disk = total_episodes(root) if (root / "meta" / "info.json").exists() else 0
+    journaled = {int(p.stem.split("_")[1]) for p in journal.glob("episode_*.npz")}
+    assert journaled, "the kill came while episodes were waiting in the journal"
+    expected = max(journaled | {on_disk - 1}) + 1
+    record(RecordConfig(episodes=1, dataset=str(root)))
+    dataset = load(root)
+    assert dataset.meta.total_episodes == expected + 1
+    assert sorted(set(int(e) for e in dataset.hf_dataset["episode_index"])) == list(
+        range(expected + 1)
+    )
+    assert not journal.exists()
+
+
+def test_a_journal_entry_already_in_the_dataset_is_not_written_twice(tmp_path):
+    env = gym.make(scenarios.ENV_IDS["overtake"])
+    guide = SurrogateHuman("overtake")
+    root = tmp_path / "replayed"
+    episodes = [run_episode(env, guide, k, seed=20 + k)[0] for k in range(2)]
+    args = (root, "local/replayed", 5, features_for("steering"), env.unwrapped.TASK)
+    with EpisodeWriter(*args) as writer:
+        writer.write(episodes[0])
+    journal = journal_dir(root)
+    journal.mkdir()
+    # a crash after the dataset was finalized, before episode 0 left the journal; episode 1 waits
+    for index, frames in enumerate(episodes):
+        with (journal / f"episode_{index:06d}.npz").open("wb") as f:
+            np.savez(f, **episode_columns(frames), summary=np.array(json.dumps({"index": index})))
+    with EpisodeWriter(*args) as writer:
+        assert writer.next_episode == 2
+    dataset = load(root)
+    assert dataset.meta.total_episodes == 2
+    assert len(dataset) == sum(len(e) for e in episodes)
+    np.testing.assert_array_equal(
+        np.array(dataset.hf_dataset["action"]).reshape(-1)[len(episodes[0]) :],
+        np.concatenate([f.action for f in episodes[1]]),
+    )
