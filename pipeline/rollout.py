@@ -7,10 +7,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from guides.base import Guide
+from guides.base import Guide, GuideDecision
 from pipeline.dataset import Frame
 from pipeline.mcap_log import McapLog
 from scenarios.base import STATE_FIELDS
+
+
+def _agent_drives(proposed: np.ndarray) -> GuideDecision:
+    return GuideDecision(takeover=False, action=proposed, reason="")
 
 
 @dataclass
@@ -30,21 +34,28 @@ class EpisodeSummary:
 
 def run_episode(
     env,
-    guide: Guide,
+    guide: Guide | None,
     episode: int,
     seed: int,
     agent: Callable[[dict], np.ndarray] | None = None,
     log: McapLog | None = None,
 ) -> tuple[list[Frame], EpisodeSummary]:
-    """Drive one episode; ``agent=None`` records a demonstration (the guide drives throughout)."""
+    """Drive one episode; ``agent=None`` records a demonstration (the guide drives throughout),
+    ``guide=None`` lets the agent drive alone (evaluation). An agent with a ``reset()`` method is
+    reset first."""
+    if guide is None and agent is None:
+        raise ValueError("an episode needs a driver: an agent, a guide, or both")
     obs, info = env.reset(seed=seed)
-    guide.reset(episode)
+    if guide is not None:
+        guide.reset(episode)
+    if hasattr(agent, "reset"):
+        agent.reset()
     summary = EpisodeSummary(episode=episode, seed=seed)
     frames: list[Frame] = []
     was_guided, done = False, False
     while not done:
         proposed = None if agent is None else np.asarray(agent(obs), np.float32).reshape(1)
-        decision = guide(env, proposed)
+        decision = _agent_drives(proposed) if guide is None else guide(env, proposed)
         executed = decision.action if decision.takeover else proposed
         policy_action = executed if proposed is None else proposed
         next_obs, reward, terminated, truncated, info = env.step(executed)
@@ -85,7 +96,11 @@ def run_episode(
     if log is not None:
         log.write(
             "/episode_outcome",
-            {**summary.__dict__, "guide": guide.kind, "surrogate": guide.is_surrogate},
+            {
+                **summary.__dict__,
+                "guide": "none" if guide is None else guide.kind,
+                "surrogate": guide is not None and guide.is_surrogate,
+            },
             advance=True,
         )
         log.flush()

@@ -1,0 +1,35 @@
+"""A trained actor driving a scenario: camera frames -> policy state -> action."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from scenarios.state import FrameStacker
+
+
+class PolicyAgent:
+    """Callable agent for :func:`pipeline.rollout.run_episode`; stacks frames with the same
+    preprocessing the dataset path uses, so the actor sees identical tensors in both.
+
+    ``noise_std`` adds Gaussian exploration noise (clipped to [-1, 1]); ``rng`` makes it
+    reproducible."""
+
+    def __init__(
+        self, actor: torch.nn.Module, noise_std: float = 0.0, rng: np.random.Generator | None = None
+    ) -> None:
+        self.actor, self.noise_std = actor, noise_std
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.frames = FrameStacker()
+        self.last_state: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.frames = FrameStacker()
+
+    @torch.inference_mode()
+    def __call__(self, observation: dict) -> np.ndarray:
+        self.last_state = self.frames(observation["image"])
+        action = self.actor(torch.from_numpy(self.last_state)[None]).numpy()[0]
+        if self.noise_std > 0:
+            action = action + self.rng.normal(0.0, self.noise_std, size=action.shape)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)

@@ -1,0 +1,129 @@
+"""A recorded LeRobot dataset as in-memory transitions for behaviour cloning and replay.
+
+The dataset is read with lerobot's stock ``LeRobotDataset`` and every frame is turned into the
+policy state by the one preprocessing function, ``scenarios.state.policy_state``: the previous
+frame of the same episode and this one, the first frame of an episode repeated (as lerobot's
+``delta_timestamps`` padding does). Decoding the whole dataset once and sampling batches from
+memory is much faster than lerobot's per-item ``delta_timestamps`` path (``make bench``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import cv2
+import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from scenarios.state import policy_state
+
+
+@dataclass
+class Transitions:
+    """Column arrays, one row per recorded step."""
+
+    state: np.ndarray
+    """(N, 2, 45, 80) uint8 policy state s_t."""
+    next_state: np.ndarray
+    """(N, 2, 45, 80) uint8 s_{t+1}; for an episode's last step, s_t itself (see ``bootstrap``)."""
+    action: np.ndarray
+    """(N, A) float32 executed action a_t (the guide's where it intervened)."""
+    reward: np.ndarray
+    """(N,) float32 environment reward r_t."""
+    done: np.ndarray
+    """(N,) bool: the episode terminated at this step (collision, success, route-off...)."""
+    bootstrap: np.ndarray
+    """(N,) bool: s_{t+1} is known, or not needed (terminal); False only on the last step of an
+    episode cut by its time limit, whose next observation lerobot does not store."""
+    is_intervention: np.ndarray
+    """(N,) bool: the guide was in control, I(s_t)."""
+    policy_action: np.ndarray
+    """(N, A) float32 what the agent proposed, a_RL."""
+    episode_index: np.ndarray
+    """(N,) int64 dataset episode of each step."""
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    def select(self, mask: np.ndarray) -> Transitions:
+        return Transitions(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
+
+    def intervention_onsets(self) -> np.ndarray:
+        """(N,) bool: the first step of each intervention (Eq. 16's penalty goes there)."""
+        previous = np.concatenate([[False], self.is_intervention[:-1]])
+        starts = np.concatenate([[True], self.episode_index[1:] != self.episode_index[:-1]])
+        return self.is_intervention & (~previous | starts)
+
+
+def shaped_reward(transitions: Transitions, penalty: float) -> np.ndarray:
+    """Eq. 16: ``r_t + r_penalty`` on the first step of each intervention, ``r_t`` elsewhere."""
+    return transitions.reward + np.float32(penalty) * transitions.intervention_onsets()
+
+
+def load_transitions(root: Path, repo_id: str | None = None) -> Transitions:
+    """Every step of a LeRobot dataset recorded by this project, as :class:`Transitions`."""
+    root = Path(root)
+    if not (root / "meta" / "info.json").exists():
+        raise FileNotFoundError(f"{root} is not a LeRobot dataset (no meta/info.json)")
+    dataset = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+    if "complementary_info.is_intervention" not in dataset.meta.features:
+        raise ValueError(f"{root} was not recorded by pta-rlhg: no intervention flags")
+    table = dataset.hf_dataset.with_format("numpy")
+    images = _decode_images(dataset.hf_dataset.data.column("observation.image"))
+    episode = np.asarray(table["episode_index"]).reshape(-1).astype(np.int64)
+    order = np.lexsort((np.asarray(table["frame_index"]).reshape(-1), episode))
+    images, episode = images[order], episode[order]
+
+    def column(name: str) -> np.ndarray:
+        return np.asarray(table[name])[order]
+
+    first = np.concatenate([[True], episode[1:] != episode[:-1]])
+    last = np.concatenate([episode[1:] != episode[:-1], [True]])
+    index = np.arange(len(episode))
+    previous = np.where(first, index, index - 1)
+    state = policy_state(images[previous], images)
+    following = np.where(last, index, index + 1)
+    next_state = state[following]
+    done = column("next.done").reshape(-1).astype(bool)
+    return Transitions(
+        state=state,
+        next_state=next_state,
+        action=column("action").astype(np.float32).reshape(len(index), -1),
+        reward=column("next.reward").astype(np.float32).reshape(-1),
+        done=done,
+        bootstrap=~last | done,
+        is_intervention=column("complementary_info.is_intervention").reshape(-1).astype(bool),
+        policy_action=column("complementary_info.policy_action")
+        .astype(np.float32)
+        .reshape(len(index), -1),
+        episode_index=episode,
+    )
+
+
+def _decode_images(column) -> np.ndarray:
+    """The image column's PNG bytes -> (N, H, W, 3) uint8 RGB. OpenCV decodes about 8x faster
+    than going through ``datasets``' PIL decoding."""
+    images = []
+    for chunk in column.chunks:
+        for data in chunk.field("bytes").to_pylist():
+            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            images.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    return np.stack(images)
+
+
+def split_episodes(
+    transitions: Transitions, validation_fraction: float, seed: int
+) -> tuple[Transitions, Transitions]:
+    """Episode-level train/validation split (no episode on both sides); at least one each when
+    there are two or more episodes."""
+    episodes = np.unique(transitions.episode_index)
+    rng = np.random.default_rng(seed)
+    shuffled = rng.permutation(episodes)
+    n_val = int(round(validation_fraction * len(episodes)))
+    if len(episodes) >= 2:
+        n_val = min(max(n_val, 1), len(episodes) - 1)
+    else:
+        n_val = 0
+    val = np.isin(transitions.episode_index, shuffled[:n_val])
+    return transitions.select(~val), transitions.select(val)

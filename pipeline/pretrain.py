@@ -1,0 +1,178 @@
+"""Stage 1: behaviour cloning of a PTA (TEBC) or CNN (BC) actor from a LeRobot dataset (Eq. 5).
+
+    python -m pipeline.pretrain --dataset=datasets/overtake-demos --policy=pta \
+        --out=outputs/overtake/pta-bc
+
+Writes ``<out>/pretrained_model/`` (config.json + model.safetensors + training_state.pt), the
+loss curves (``<out>/train_log.csv`` and TensorBoard events in ``<out>/tensorboard/``) and the
+test rollouts of the final policy (``<out>/eval.json``, seeds disjoint from training).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import draccus
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from pipeline.offline_data import Transitions, load_transitions, split_episodes
+from pipeline.policy_eval import evaluate_policy, metrics
+from pipeline.protocol import scenario_of_task, evaluation_seeds
+from policies.checkpoint import save_pretrained
+from policies.config import KINDS, PolicyConfig
+from policies.networks import make_actor
+
+CHECKPOINT = "pretrained_model"
+"""Subfolder of a run that holds its checkpoint (LeRobot's name)."""
+
+
+@dataclass
+class PretrainConfig:
+    dataset: str = "datasets/overtake-demos"
+    """LeRobot dataset recorded by ``make record`` (its scenario is read from its task)."""
+    policy: str = "pta"
+    """pta (TEBC: the Transformer-enabled actor) or cnn (the BC baseline)."""
+    out: str = "outputs/overtake/pta-bc"
+    """Run folder: checkpoint, loss curves, evaluation."""
+    steps: int = 2000
+    """Gradient steps."""
+    batch_size: int = 128
+    """Samples per step."""
+    lr: float = 2e-4
+    """Adam learning rate (Table I's BC rate)."""
+    validation_fraction: float = 0.1
+    """Fraction of the dataset's episodes held out for the validation loss."""
+    log_every: int = 100
+    """Steps between validation-loss measurements."""
+    eval_episodes: int = 50
+    """Test episodes run at the end (training density, no guidance); 0 skips them."""
+    seed: int = 0
+    """Seeds the weights, the split, the batches and the test episodes."""
+    threads: int = 2
+    """torch CPU threads."""
+
+
+def bc_loss(actor: torch.nn.Module, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """Eq. 5: mean squared error between the policy's and the demonstrated action."""
+    return torch.mean((actor(state) - action) ** 2)
+
+
+def validation_loss(actor: torch.nn.Module, data: Transitions, batch_size: int) -> float:
+    if len(data) == 0:
+        return float("nan")
+    total = 0.0
+    with torch.inference_mode():
+        for start in range(0, len(data), batch_size):
+            state = torch.from_numpy(data.state[start : start + batch_size])
+            action = torch.from_numpy(data.action[start : start + batch_size])
+            total += bc_loss(actor, state, action).item() * len(action)
+    return total / len(data)
+
+
+def pretrain(config: PretrainConfig) -> dict:
+    if config.policy not in KINDS:
+        raise ValueError(f"unknown policy {config.policy!r}; choose one of {list(KINDS)}")
+    torch.manual_seed(config.seed)
+    torch.set_num_threads(config.threads)
+    root = Path(config.dataset)
+    transitions = load_transitions(root)
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    tasks = list(LeRobotDatasetMetadata(f"local/{root.name}", root=root).tasks.index)
+    if len(tasks) != 1:
+        raise ValueError(f"{root} holds {len(tasks)} tasks; behaviour cloning needs one scenario")
+    scenario = scenario_of_task(tasks[0])
+    train, val = split_episodes(transitions, config.validation_fraction, config.seed)
+    actor = make_actor(
+        PolicyConfig(kind=config.policy, scenario=scenario, action_dim=train.action.shape[1])
+    )
+    optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
+    rng = np.random.default_rng(config.seed)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    board = SummaryWriter(out / "tensorboard")
+    curve = []
+    start = time.perf_counter()
+    bar = tqdm(range(1, config.steps + 1), desc=f"pretrain {config.policy} on {root.name}")
+    for step in bar:
+        rows = rng.integers(0, len(train), size=config.batch_size)
+        loss = bc_loss(
+            actor, torch.from_numpy(train.state[rows]), torch.from_numpy(train.action[rows])
+        )
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        board.add_scalar("bc/train_loss", loss.item(), step)
+        if step % config.log_every == 0 or step == config.steps:
+            actor.eval()
+            val_loss = validation_loss(actor, val, 512)
+            actor.train()
+            board.add_scalar("bc/validation_loss", val_loss, step)
+            curve.append({"step": step, "train_loss": loss.item(), "validation_loss": val_loss})
+            bar.set_postfix(train=f"{loss.item():.4f}", val=f"{val_loss:.4f}")
+    seconds = time.perf_counter() - start
+    board.close()
+    with (out / "train_log.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["step", "train_loss", "validation_loss"])
+        writer.writeheader()
+        writer.writerows(curve)
+    actor.eval()
+    training_state = {
+        "stage": "pretrain",
+        "step": config.steps,
+        "optimizer": optimizer.state_dict(),
+        "config": asdict(config),
+    }
+    save_pretrained(actor, out / CHECKPOINT, training_state=training_state)
+    result = {
+        "scenario": scenario,
+        "policy": config.policy,
+        "dataset": str(root),
+        "train_frames": len(train),
+        "validation_frames": len(val),
+        "train_episodes": int(len(np.unique(train.episode_index))),
+        "steps": config.steps,
+        "train_seconds": seconds,
+        "samples_per_s": config.steps * config.batch_size / seconds,
+        "final_train_loss": curve[-1]["train_loss"],
+        "final_validation_loss": curve[-1]["validation_loss"],
+    }
+    if config.eval_episodes > 0:
+        seeds = evaluation_seeds(config.seed, config.eval_episodes)
+        rows = evaluate_policy(actor, scenario, seeds)
+        result["evaluation"] = {
+            **metrics(rows),
+            "density": 1.0,
+            "guidance": "none",
+            "seeds": [seeds[0], seeds[-1]],
+        }
+        result["episodes"] = rows
+    (out / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def main() -> None:
+    config = draccus.parse(config_class=PretrainConfig)
+    result = pretrain(config)
+    line = (
+        f"{config.policy} behaviour cloning on {result['train_frames']} frames: "
+        f"validation loss {result['final_validation_loss']:.4f}"
+    )
+    if "evaluation" in result:
+        e = result["evaluation"]
+        line += (
+            f"; {e['episodes']} test episodes: success {e['success_rate']:.0%}, "
+            f"collision {e['collision_rate']:.0%}, distance {e['distance_mean']:.1f} m"
+        )
+    print(line + f"\ncheckpoint: {Path(config.out) / CHECKPOINT}")
+
+
+if __name__ == "__main__":
+    main()
