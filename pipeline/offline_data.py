@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from pipeline.dataset import Frame, episode_columns
 from scenarios.state import policy_state
 
 
@@ -57,8 +58,8 @@ class Transitions:
 
 
 def shaped_reward(transitions: Transitions, penalty: float) -> np.ndarray:
-    """Eq. 16: ``r_t + r_penalty`` on the first step of each intervention, ``r_t`` elsewhere."""
-    return transitions.reward + np.float32(penalty) * transitions.intervention_onsets()
+    """Eq. 16: ``r_t - r_penalty`` on the first step of each intervention, ``r_t`` elsewhere."""
+    return transitions.reward - np.float32(penalty) * transitions.intervention_onsets()
 
 
 def load_transitions(root: Path, repo_id: str | None = None) -> Transitions:
@@ -78,26 +79,45 @@ def load_transitions(root: Path, repo_id: str | None = None) -> Transitions:
     def column(name: str) -> np.ndarray:
         return np.asarray(table[name])[order]
 
+    return assemble(
+        images,
+        episode,
+        action=column("action"),
+        reward=column("next.reward"),
+        done=column("next.done"),
+        is_intervention=column("complementary_info.is_intervention"),
+        policy_action=column("complementary_info.policy_action"),
+    )
+
+
+def transitions_from_frames(frames: list[Frame], episode: int) -> Transitions:
+    """One episode just driven, as :class:`Transitions` (the same path as a loaded dataset)."""
+    columns = episode_columns(frames)
+    return assemble(
+        columns["image"],
+        np.full(len(frames), episode, np.int64),
+        **{k: columns[k] for k in ("action", "reward", "done", "is_intervention", "policy_action")},
+    )
+
+
+def assemble(images, episode, action, reward, done, is_intervention, policy_action) -> Transitions:
+    """Transitions from per-step columns ordered by episode, then step."""
     first = np.concatenate([[True], episode[1:] != episode[:-1]])
     last = np.concatenate([episode[1:] != episode[:-1], [True]])
     index = np.arange(len(episode))
-    previous = np.where(first, index, index - 1)
-    state = policy_state(images[previous], images)
-    following = np.where(last, index, index + 1)
-    next_state = state[following]
-    done = column("next.done").reshape(-1).astype(bool)
+    state = policy_state(images[np.where(first, index, index - 1)], images)
+    done = np.asarray(done).reshape(-1).astype(bool)
+    n = len(index)
     return Transitions(
         state=state,
-        next_state=next_state,
-        action=column("action").astype(np.float32).reshape(len(index), -1),
-        reward=column("next.reward").astype(np.float32).reshape(-1),
+        next_state=state[np.where(last, index, index + 1)],
+        action=np.asarray(action, np.float32).reshape(n, -1),
+        reward=np.asarray(reward, np.float32).reshape(-1),
         done=done,
         bootstrap=~last | done,
-        is_intervention=column("complementary_info.is_intervention").reshape(-1).astype(bool),
-        policy_action=column("complementary_info.policy_action")
-        .astype(np.float32)
-        .reshape(len(index), -1),
-        episode_index=episode,
+        is_intervention=np.asarray(is_intervention).reshape(-1).astype(bool),
+        policy_action=np.asarray(policy_action, np.float32).reshape(n, -1),
+        episode_index=np.asarray(episode, np.int64),
     )
 
 

@@ -57,7 +57,7 @@ def test_transitions_split_by_episode_and_shape_the_reward_at_onset_only(demos):
     transitions = transitions.select(np.arange(6))
     transitions.is_intervention = flags
     transitions.episode_index = np.array([0, 0, 0, 0, 0, 1])
-    shaped = shaped_reward(transitions, penalty=-1.0)
+    shaped = shaped_reward(transitions, penalty=1.0)
     np.testing.assert_allclose(shaped - transitions.reward, [0, -1, 0, 0, -1, -1])
 
 

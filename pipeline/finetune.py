@@ -1,0 +1,508 @@
+"""Stage 2: online fine-tuning with TD3 and human guidance (RLHG, Eq. 7-17, Algorithm 1).
+
+    python -m pipeline.finetune --scenario=overtake --method=pta-rlhg \
+        --init=outputs/overtake/pta-bc --dataset=datasets/overtake-demos --episodes=500 \
+        --seed=0 --out=outputs/overtake/pta-rlhg-s0
+
+Each episode: the actor drives with exploration noise, the guide (the surrogate human unless a
+person drives) may take over (Eq. 13), the episode is appended to the LeRobot dataset (and the
+MCAP log), its transitions enter the replay buffer with the intervention penalty of Eq. 16, and
+the learner makes one TD3 update per step driven (after the episode rather than between steps,
+so driving and learning are timed apart; the count of updates is Algorithm 1's). The last 100
+episodes (the last 20% of shorter runs) run without guidance, as in the paper's protocol.
+
+The methods are presets of this one loop (:data:`METHODS`).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import signal
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import draccus
+import gymnasium as gym
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from guides import SurrogateConfig
+from pipeline.agent import PolicyAgent
+from pipeline.dataset import features_for
+from pipeline.mcap_log import McapLog
+from pipeline.offline_data import (
+    Transitions,
+    load_transitions,
+    shaped_reward,
+    transitions_from_frames,
+)
+from pipeline.protocol import check_training_seed
+from pipeline.record import RecordConfig, make_guide, write_card
+from pipeline.replay import ReplayBuffer
+from pipeline.rollout import run_episode
+from pipeline.writer import SUMMARIES, EpisodeWriter, wait_for_writer
+from policies.checkpoint import CheckpointError, load_policy, load_training_state, save_pretrained
+from policies.config import PolicyConfig
+from policies.networks import TwinCritic, make_actor
+from policies.td3 import TD3Config, TD3Learner
+from scenarios import ENV_IDS
+
+CHECKPOINT = "pretrained_model"
+
+
+@dataclass(frozen=True)
+class Method:
+    policy: str
+    """Actor: pta (Transformer) or cnn."""
+    pretrained: bool
+    """Start from a behaviour-cloned actor (``--init``) with the fine-tuning actor lr (2e-6)."""
+    guidance: bool
+    """A guide may take over (Eq. 13); penalty at onset (Eq. 16); supervised actor term (Eq. 15)."""
+    prioritized: bool
+    """Prioritized replay favouring human-guided transitions (Hug-RL's mechanism)."""
+    demonstrations: bool
+    """Preload the demonstration dataset into the replay buffer (RLfD)."""
+
+
+METHODS = {
+    "pta-rlhg": Method(
+        "pta", pretrained=True, guidance=True, prioritized=True, demonstrations=False
+    ),
+    "pta-rl": Method(
+        "pta", pretrained=True, guidance=False, prioritized=False, demonstrations=False
+    ),
+    "pa-rlhg": Method(
+        "cnn", pretrained=True, guidance=True, prioritized=True, demonstrations=False
+    ),
+    "hug-rl": Method(
+        "cnn", pretrained=False, guidance=True, prioritized=True, demonstrations=False
+    ),
+    "rlfd": Method("cnn", pretrained=False, guidance=False, prioritized=False, demonstrations=True),
+    "td3": Method("cnn", pretrained=False, guidance=False, prioritized=False, demonstrations=False),
+}
+"""The paper's RL methods (Section IV-D) as switches of one implementation."""
+
+
+@dataclass
+class FinetuneConfig:
+    scenario: str = "overtake"
+    """overtake or left_turn."""
+    method: str = "pta-rlhg"
+    """One of METHODS: pta-rlhg, pta-rl, pa-rlhg, hug-rl, rlfd, td3."""
+    init: str | None = None
+    """Behaviour-cloned actor (run folder, checkpoint folder or Hub id); pretrained methods only."""
+    dataset: str = "datasets/overtake-demos"
+    """LeRobot dataset every online episode is appended to (created if missing)."""
+    demonstrations: str | None = None
+    """Dataset preloaded into the replay buffer by rlfd (default: ``dataset`` as it is at start)."""
+    out: str = "outputs/overtake/pta-rlhg-s0"
+    """Run folder: checkpoint, episodes.csv, TensorBoard, run.json."""
+    episodes: int = 500
+    """Training episodes (Table I: 500)."""
+    seed: int = 0
+    """Seeds networks, noise and replay; episode k is reset with seed ``1000 * (seed + 1) + k``."""
+    guide: str = "surrogate"
+    """surrogate (scripted stand-in), keyboard or gamepad (a person)."""
+    unguided_episodes: int | None = None
+    """Final episodes without guidance (default: 100, or the last 20% of shorter runs)."""
+    penalty: float = 1.0
+    """r_penalty of Eq. 16, subtracted on the first step of each intervention."""
+    random_steps: int = 500
+    """Steps of uniform random actions before a from-scratch actor drives (not for pretrained)."""
+    learning_starts: int = 256
+    """Transitions in the buffer before updates start."""
+    checkpoint_every: int = 25
+    """Episodes between checkpoints (one is always written at the end)."""
+    resume: bool = False
+    """Continue the run in ``out`` from its last checkpoint, replay rebuilt from the dataset."""
+    buffer_size: int = 38_400
+    """Replay capacity (Table I)."""
+    threads: int = 2
+    """torch CPU threads."""
+    density: float = 1.0
+    """Training traffic density."""
+    actor_lr: float | None = None
+    """Actor learning rate (default, Table I: 2e-6 fine-tuning a pretrained actor, else 2e-4)."""
+    td3: TD3Config = field(default_factory=TD3Config)
+    """The other TD3 hyperparameters (Table I); ``td3.actor_lr`` is replaced by ``actor_lr``."""
+    surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
+    """The surrogate human's intervention rule."""
+
+
+def unguided_tail(config: FinetuneConfig) -> int:
+    if config.unguided_episodes is not None:
+        return config.unguided_episodes
+    return 100 if config.episodes >= 500 else int(round(0.2 * config.episodes))
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    return 1000 * (seed + 1) + episode
+
+
+def resolve_checkpoint(path: str | Path) -> str:
+    """A run folder stands for its checkpoint."""
+    local = Path(path)
+    return str(local / CHECKPOINT) if (local / CHECKPOINT / "config.json").exists() else str(path)
+
+
+def build_learner(config: FinetuneConfig, method: Method) -> TD3Learner:
+    td3 = config.td3
+    if method.pretrained:
+        if config.init is None:
+            raise ValueError(f"method {config.method} fine-tunes a pretrained actor: give --init")
+        actor = load_policy(resolve_checkpoint(config.init), scenario=config.scenario)
+        if actor.config.kind != method.policy:
+            raise CheckpointError(
+                f"{config.init} holds a {actor.config.kind} actor; {config.method} needs "
+                f"{method.policy}"
+            )
+        lr = 2e-6 if config.actor_lr is None else config.actor_lr
+    else:
+        actor = make_actor(PolicyConfig(kind=method.policy, scenario=config.scenario))
+        lr = 2e-4 if config.actor_lr is None else config.actor_lr
+    td3 = TD3Config(
+        **{**asdict(td3), "actor_lr": lr, "human_guidance": method.guidance, "seed": config.seed}
+    )
+    return TD3Learner(actor, TwinCritic(actor.config), td3)
+
+
+def to_batch(sample: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    keys = ("state", "action", "reward", "next_state", "done", "is_intervention", "weight")
+    return {k: torch.from_numpy(np.ascontiguousarray(sample[k])) for k in keys}
+
+
+def add_to_buffer(buffer: ReplayBuffer, data: Transitions, penalty: float | None) -> None:
+    """Transitions whose successor is known; the critic learns the shaped reward (Eq. 16)."""
+    reward = shaped_reward(data, penalty) if penalty is not None else data.reward
+    keep = data.bootstrap
+    if keep.any():
+        buffer.add_batch(
+            data.state[keep],
+            data.action[keep],
+            reward[keep],
+            data.next_state[keep],
+            data.done[keep],
+            data.is_intervention[keep],
+            data.policy_action[keep],
+        )
+
+
+class RandomAgent:
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+
+    def __call__(self, observation: dict) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, size=1).astype(np.float32)
+
+
+def finetune(config: FinetuneConfig) -> dict:
+    if config.method not in METHODS:
+        raise ValueError(f"unknown method {config.method!r}; choose one of {list(METHODS)}")
+    if config.scenario not in ENV_IDS:
+        raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
+    method = METHODS[config.method]
+    check_training_seed(episode_seed(config.seed, 0), config.episodes)
+    torch.manual_seed(config.seed)
+    torch.set_num_threads(config.threads)
+    out = Path(config.out)
+    run_id = str(out.resolve())
+    learner = build_learner(config, method)
+    buffer = ReplayBuffer(
+        config.buffer_size,
+        state_shape=(
+            learner.actor.config.frames,
+            learner.actor.config.height,
+            learner.actor.config.width,
+        ),
+        action_dim=learner.actor.config.action_dim,
+        seed=config.seed,
+        prioritized=method.prioritized,
+    )
+    rng = np.random.default_rng(config.seed)
+    penalty = config.penalty if method.guidance else None
+    dataset = Path(config.dataset)
+    start_episode, steps_done = 0, 0
+    if config.resume:
+        start_episode, steps_done = _resume(config, learner, buffer, penalty, run_id, rng)
+    else:
+        if (out / CHECKPOINT).exists():
+            raise FileExistsError(f"{out} holds a run already: pass --resume=true or another --out")
+    if method.demonstrations:
+        add_to_buffer(buffer, demonstrations(Path(config.demonstrations or config.dataset)), None)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
+    env = gym.make(ENV_IDS[config.scenario], density=config.density)
+    base = env.unwrapped
+    fps = base.config["policy_frequency"]
+    guide = (
+        make_guide(
+            RecordConfig(scenario=config.scenario, guide=config.guide, surrogate=config.surrogate)
+        )
+        if method.guidance
+        else None
+    )
+    tail_start = config.episodes - unguided_tail(config)
+    writer = EpisodeWriter(
+        dataset, f"local/{dataset.name}", fps, features_for(base.ACTION_NAME), base.TASK
+    )
+    log_path = out / "logs" / f"{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+    log = McapLog(log_path, fps)
+    board = SummaryWriter(out / "tensorboard")
+    episodes_csv = out / "episodes.csv"
+    agent = PolicyAgent(learner.actor, noise_std=learner.config.exploration_noise, rng=rng)
+    random_agent = RandomAgent(rng)
+    timing = {"drive_s": 0.0, "learn_s": 0.0}
+    recent: list[bool] = []
+    previous_sigterm = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    bar = tqdm(
+        range(start_episode, config.episodes),
+        initial=start_episode,
+        total=config.episodes,
+        desc=f"finetune {config.method} on {config.scenario}",
+    )
+    episode = start_episode
+    try:
+        for episode in bar:
+            guided = guide is not None and episode < tail_start
+            scratch_warmup = not method.pretrained and steps_done < config.random_steps
+            t0 = time.perf_counter()
+            learner.actor.eval()
+            frames, summary = run_episode(
+                env,
+                guide if guided else None,
+                episode,
+                episode_seed(config.seed, episode),
+                agent=random_agent if scratch_warmup else agent,
+                log=log,
+            )
+            data = transitions_from_frames(frames, episode)
+            t1 = time.perf_counter()
+            writer.write(
+                frames,
+                {
+                    **summary.__dict__,
+                    "guide": guide.kind if guided else "none",
+                    "surrogate": bool(guided and guide.is_surrogate),
+                    "run": run_id,
+                    "method": config.method,
+                    "run_episode": episode,
+                },
+            )
+            add_to_buffer(buffer, data, penalty)
+            steps_done += len(frames)
+            losses = _learn(learner, buffer, len(frames), config.learning_starts)
+            learner.decay_lr()
+            timing["drive_s"] += t1 - t0
+            timing["learn_s"] += time.perf_counter() - t1
+            row = {
+                "episode": episode,
+                "seed": summary.seed,
+                "guided": guided,
+                "return": summary.reward,
+                "shaped_return": float(
+                    shaped_reward(data, penalty).sum() if penalty is not None else summary.reward
+                ),
+                "distance": summary.distance,
+                "success": summary.success,
+                "collision": summary.collision,
+                "steps": summary.steps,
+                "interventions": summary.interventions,
+                "intervened_steps": summary.intervened_steps,
+                "updates": learner.updates,
+                **losses,
+                "actor_lr": learner.actor_optimizer.param_groups[0]["lr"],
+            }
+            _append_row(episodes_csv, row)
+            for key in ("return", "shaped_return", "distance", "interventions", "intervened_steps"):
+                board.add_scalar(f"episode/{key}", row[key], episode)
+            board.add_scalar("episode/success", float(row["success"]), episode)
+            for key, value in losses.items():
+                board.add_scalar(f"learner/{key}", value, episode)
+            recent = (recent + [summary.success])[-20:]
+            bar.set_postfix(success=f"{np.mean(recent):.0%}", guided=guided)
+            if (episode + 1) % config.checkpoint_every == 0:
+                _save(out, learner, episode + 1, steps_done, rng)
+        episode = config.episodes
+    finally:
+        signal.signal(signal.SIGTERM, previous_sigterm)
+        log.close()
+        env.close()
+        board.close()
+        writer.close()
+        if (dataset / "meta" / "info.json").exists():
+            write_card(dataset, config.scenario, base.TASK)
+    _save(out, learner, config.episodes, steps_done, rng)
+    result = _summarize(out, config, timing, guide)
+    (out / "run.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def _learn(learner: TD3Learner, buffer: ReplayBuffer, updates: int, learning_starts: int) -> dict:
+    if len(buffer) < max(learning_starts, learner.config.batch_size):
+        return {}
+    critic, actor = [], []
+    learner.actor.train()
+    for _ in range(updates):
+        sample = buffer.sample(learner.config.batch_size)
+        metrics = learner.update(to_batch(sample))
+        if buffer.prioritized:
+            buffer.update_priorities(sample["index"], learner.td_errors)
+        critic.append(metrics["critic_loss"])
+        if "actor_loss" in metrics:
+            actor.append(metrics["actor_loss"])
+    learner.actor.eval()
+    out = {"critic_loss": float(np.mean(critic))}
+    if actor:
+        out["actor_loss"] = float(np.mean(actor))
+    return out
+
+
+def _append_row(path: Path, row: dict) -> None:
+    columns = [
+        "episode",
+        "seed",
+        "guided",
+        "return",
+        "shaped_return",
+        "distance",
+        "success",
+        "collision",
+        "steps",
+        "interventions",
+        "intervened_steps",
+        "updates",
+        "critic_loss",
+        "actor_loss",
+        "actor_lr",
+    ]
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        if new:
+            writer.writeheader()
+        writer.writerow({k: row.get(k, "") for k in columns})
+
+
+def _save(out: Path, learner: TD3Learner, episodes: int, steps: int, rng) -> None:
+    """Write the checkpoint beside the old one, then swap, so a kill leaves one whole."""
+    staging, final, old = out / f"{CHECKPOINT}.tmp", out / CHECKPOINT, out / f"{CHECKPOINT}.old"
+    shutil.rmtree(staging, ignore_errors=True)
+    state = {
+        "stage": "finetune",
+        "episodes": episodes,
+        "steps": steps,
+        "learner": learner.state_dict(),
+        "rng": rng.bit_generator.state,
+    }
+    save_pretrained(learner.actor, staging, training_state=state)
+    if final.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        final.rename(old)
+    staging.rename(final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _resume(config, learner, buffer, penalty, run_id, rng) -> tuple[int, int]:
+    out = Path(config.out)
+    folder = out / CHECKPOINT
+    if not (folder / "config.json").exists() and (out / f"{CHECKPOINT}.old").exists():
+        folder = out / f"{CHECKPOINT}.old"  # killed mid-swap
+    state = load_training_state(folder) if (folder / "config.json").exists() else None
+    if state is None or state.get("stage") != "finetune":
+        raise FileNotFoundError(f"no fine-tuning checkpoint to resume in {out}")
+    learner.load_state_dict(state["learner"])
+    rng.bit_generator.state = state["rng"]
+    dataset = Path(config.dataset)
+    wait_for_writer(dataset)
+    ours = _run_episodes(dataset, run_id)
+    steps = int(state["steps"])
+    if ours:
+        data = load_transitions(dataset)
+        mask = np.isin(data.episode_index, sorted(ours))
+        add_to_buffer(buffer, data.select(mask), penalty)
+        steps = int(mask.sum())
+    # episodes driven after the checkpoint are in the dataset and the buffer: keep counting
+    done = max([state["episodes"], *[e + 1 for e in ours.values()]])
+    rows = out / "episodes.csv"
+    if rows.exists():
+        kept = [
+            line
+            for line in rows.read_text().splitlines()
+            if not line[:1].isdigit() or int(line.split(",")[0]) < done
+        ]
+        rows.write_text("\n".join(kept) + "\n")
+    return done, steps
+
+
+def _summaries(dataset: Path) -> list[dict]:
+    path = dataset / "meta" / SUMMARIES
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _run_episodes(dataset: Path, run_id: str) -> dict[int, int]:
+    """Dataset episode index -> run episode, for the episodes this run appended."""
+    return {r["index"]: r["run_episode"] for r in _summaries(dataset) if r.get("run") == run_id}
+
+
+def demonstrations(dataset: Path) -> Transitions:
+    """The recorded demonstrations of a dataset: its episodes no fine-tuning run appended."""
+    data = load_transitions(dataset)
+    online = [r["index"] for r in _summaries(dataset) if "run" in r]
+    return data.select(~np.isin(data.episode_index, online))
+
+
+def _summarize(out: Path, config: FinetuneConfig, timing: dict, guide) -> dict:
+    with (out / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    tail = rows[-unguided_tail(config) or len(rows) :] if rows else []
+
+    def mean(key, part):
+        return float(np.mean([float(r[key]) for r in part])) if part else float("nan")
+
+    def rate(key, part):
+        return float(np.mean([r[key] == "True" for r in part])) if part else float("nan")
+
+    return {
+        "scenario": config.scenario,
+        "method": config.method,
+        "seed": config.seed,
+        "episodes": len(rows),
+        "guide": "none" if guide is None else guide.kind,
+        "surrogate": bool(guide is not None and guide.is_surrogate),
+        "final_window": len(tail),
+        "final_return_mean": mean("return", tail),
+        "final_success_rate": rate("success", tail),
+        "final_collision_rate": rate("collision", tail),
+        "final_distance_mean": mean("distance", tail),
+        "interventions_total": int(sum(int(r["interventions"]) for r in rows)),
+        "drive_seconds": timing["drive_s"],
+        "learn_seconds": timing["learn_s"],
+        "checkpoint": str(out / CHECKPOINT),
+    }
+
+
+def _exit_on_sigterm(signum, frame) -> None:
+    raise SystemExit(128 + signum)
+
+
+def main() -> None:
+    config = draccus.parse(config_class=FinetuneConfig)
+    result = finetune(config)
+    print(
+        f"{config.method} on {config.scenario}: last {result['final_window']} episodes "
+        f"(no guidance) return {result['final_return_mean']:.2f}, success "
+        f"{result['final_success_rate']:.0%}; interventions {result['interventions_total']} "
+        f"(guide: {result['guide']}{', a scripted stand-in' if result['surrogate'] else ''}); "
+        f"checkpoint {result['checkpoint']}"
+    )
+
+
+if __name__ == "__main__":
+    main()

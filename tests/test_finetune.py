@@ -1,0 +1,127 @@
+"""The online stage: every method for a few real episodes, appending to the dataset; resume."""
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from pipeline.finetune import METHODS, FinetuneConfig, finetune
+from pipeline.pretrain import PretrainConfig, pretrain
+from pipeline.record import RecordConfig, record
+from pipeline.writer import wait_for_writer
+from policies.td3 import TD3Config
+
+SMALL = dict(learning_starts=32, random_steps=20, td3=TD3Config(batch_size=16))
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    base = tmp_path_factory.mktemp("finetune")
+    demos = base / "demos"
+    record(RecordConfig(scenario="overtake", episodes=2, dataset=str(demos), seed=3))
+    inits = {}
+    for policy in ("pta", "cnn"):
+        out = base / f"{policy}-bc"
+        pretrain(
+            PretrainConfig(
+                dataset=str(demos),
+                policy=policy,
+                out=str(out),
+                steps=3,
+                batch_size=8,
+                log_every=1,
+                eval_episodes=0,
+            )
+        )
+        inits[policy] = str(out)
+    return base, demos, inits
+
+
+def rows(out):
+    with (out / "episodes.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def dataset_episodes(root):
+    wait_for_writer(root)
+    return LeRobotDataset(f"local/{root.name}", root=root).meta.total_episodes
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_three_real_episodes_per_method_append_to_the_dataset(setup, name, tmp_path):
+    base, demos, inits = setup
+    method = METHODS[name]
+    dataset = tmp_path / "online"
+    config = FinetuneConfig(
+        method=name,
+        init=inits[method.policy] if method.pretrained else None,
+        dataset=str(dataset),
+        demonstrations=str(demos),
+        out=str(tmp_path / "run"),
+        episodes=3,
+        unguided_episodes=1,
+        **SMALL,
+    )
+    result = finetune(config)
+    assert dataset_episodes(dataset) == 3
+    log = rows(tmp_path / "run")
+    assert [int(r["episode"]) for r in log] == [0, 1, 2]
+    assert int(log[-1]["updates"]) > 0, "the learner updated"
+    assert log[-1]["guided"] == "False", "the last episodes run without guidance"
+    for r in log:
+        onsets = int(r["interventions"])
+        assert onsets == 0 or method.guidance
+        penalty = config.penalty if method.guidance else 0.0
+        assert float(r["shaped_return"]) == pytest.approx(
+            float(r["return"]) - penalty * onsets, abs=1e-4
+        ), "Eq. 16: the penalty fires once per intervention, at its onset"
+    assert result["guide"] == ("surrogate" if method.guidance else "none")
+    summaries = [
+        json.loads(line)
+        for line in (dataset / "meta" / "pta_episodes.jsonl").read_text().splitlines()
+    ]
+    assert [s["method"] for s in summaries] == [name] * 3
+    assert (tmp_path / "run" / "pretrained_model" / "model.safetensors").exists()
+
+
+def test_resume_continues_the_episode_count_after_a_sigkill(setup, tmp_path):
+    base, demos, inits = setup
+    dataset, out = tmp_path / "online", tmp_path / "run"
+    command = [
+        sys.executable,
+        "-m",
+        "pipeline.finetune",
+        "--method=td3",
+        "--episodes=60",
+        f"--dataset={dataset}",
+        f"--out={out}",
+        "--checkpoint_every=2",
+        "--learning_starts=32",
+        "--random_steps=20",
+        "--td3.batch_size=16",
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 180
+    while time.time() < deadline:
+        if (out / "episodes.csv").exists() and len(rows(out)) >= 5:
+            break
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    driven = len(rows(out))
+    kept = dataset_episodes(dataset)
+    assert kept >= driven - 1, "a SIGKILL loses at most the episode in flight"
+    total = kept + 2
+    finetune(
+        FinetuneConfig(
+            method="td3", dataset=str(dataset), out=str(out), episodes=total, resume=True, **SMALL
+        )
+    )
+    episodes = [int(r["episode"]) for r in rows(out)]
+    assert episodes == list(range(total))
+    assert dataset_episodes(dataset) == total
