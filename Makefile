@@ -10,7 +10,8 @@ SEED ?= 0
 SCENARIO ?= overtake
 DRIVER ?= expert
 
-.PHONY: install demo test lint bench drive scenario-table record mcap-summary push pull clean
+.PHONY: install demo test lint bench drive scenario-table record mcap-summary push pull clean \
+	pretrain finetune
 
 install: $(STAMP)
 
@@ -40,10 +41,32 @@ record: install
 mcap-summary: install
 	$(PY) -m pipeline.mcap_log $(LOG)
 
-## Share a dataset on the Hugging Face Hub, or bring one into datasets/:
-## make push DATASET=datasets/overtake-demos REPO_ID=user/name   make pull REPO_ID=user/name DATASET=datasets/name
+## Behaviour cloning (POLICY=pta: TEBC, POLICY=cnn: BC):
+## make pretrain DATASET=datasets/overtake-demos POLICY=pta OUT=outputs/overtake/pta-bc [STEPS=4000]
+POLICY ?= pta
+STEPS ?= 4000
+OUT ?= outputs/$(SCENARIO)/$(POLICY)-bc
+pretrain: install
+	$(PY) -m pipeline.pretrain --dataset=$(DATASET) --policy=$(POLICY) --out=$(OUT) --steps=$(STEPS) --seed=$(SEED)
+
+## Online fine-tuning; every episode is appended to DATASET. RESUME=1 continues the run in OUT:
+## make finetune SCENARIO=overtake METHOD=pta-rlhg INIT=outputs/overtake/pta-bc EPISODES=500 SEED=0 OUT=outputs/overtake/pta-rlhg-s0
+METHOD ?= pta-rlhg
+INIT ?=
+RESUME ?= 0
+FT_EPISODES ?= $(if $(filter command line,$(origin EPISODES)),$(EPISODES),500)
+finetune: install
+	$(PY) -m pipeline.finetune --scenario=$(SCENARIO) --method=$(METHOD) $(if $(INIT),--init=$(INIT)) \
+		--dataset=$(DATASET) --episodes=$(FT_EPISODES) --seed=$(SEED) --guide=$(GUIDE) \
+		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/$(SCENARIO)/$(METHOD)-s$(SEED)) \
+		$(if $(filter 1 true yes,$(RESUME)),--resume=true)
+
+## Share a dataset or a checkpoint on the Hugging Face Hub, or bring a dataset into datasets/:
+## make push DATASET=datasets/overtake-demos REPO_ID=user/name   make push CHECKPOINT=outputs/overtake/pta-bc REPO_ID=user/name
+## make pull REPO_ID=user/name DATASET=datasets/name
+CHECKPOINT ?=
 push: install
-	$(PY) -m pipeline.hub --command=push --dataset=$(DATASET) --repo_id=$(REPO_ID)
+	$(PY) -m pipeline.hub --command=push --dataset=$(DATASET) --repo_id=$(REPO_ID) $(if $(CHECKPOINT),--checkpoint=$(CHECKPOINT))
 
 pull: install
 	$(PY) -m pipeline.hub --command=pull --dataset=$(DATASET) --repo_id=$(REPO_ID)

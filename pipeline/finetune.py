@@ -126,6 +126,8 @@ class FinetuneConfig:
     """torch CPU threads."""
     density: float = 1.0
     """Training traffic density."""
+    actor_warmup: int = 2000
+    """Critic-only updates before a pretrained actor is fine-tuned (0 for from-scratch methods)."""
     actor_lr: float | None = None
     """Actor learning rate (default, Table I: 2e-6 fine-tuning a pretrained actor, else 2e-4)."""
     td3: TD3Config = field(default_factory=TD3Config)
@@ -165,8 +167,15 @@ def build_learner(config: FinetuneConfig, method: Method) -> TD3Learner:
     else:
         actor = make_actor(PolicyConfig(kind=method.policy, scenario=config.scenario))
         lr = 2e-4 if config.actor_lr is None else config.actor_lr
+    warmup = config.actor_warmup if method.pretrained else 0
     td3 = TD3Config(
-        **{**asdict(td3), "actor_lr": lr, "human_guidance": method.guidance, "seed": config.seed}
+        **{
+            **asdict(td3),
+            "actor_lr": lr,
+            "human_guidance": method.guidance,
+            "seed": config.seed,
+            "actor_warmup": warmup,
+        }
     )
     return TD3Learner(actor, TwinCritic(actor.config), td3)
 

@@ -2,6 +2,10 @@
 
     python -m pipeline.hub --command=push --dataset=datasets/overtake-demos --repo_id=user/name
     python -m pipeline.hub --command=pull --repo_id=user/name --dataset=datasets/name
+    python -m pipeline.hub --command=push --checkpoint=outputs/overtake/pta-bc --repo_id=user/name
+
+A checkpoint goes to a Hub *model* repository (``config.json`` + ``model.safetensors`` + a model
+card); ``policies.checkpoint.load_policy("user/name")`` loads it back.
 
 Without network or credentials the command fails with the reason and changes nothing on disk:
 a push only reads the dataset; a pull downloads into a staging folder, checks that lerobot loads
@@ -74,12 +78,54 @@ def pull(repo_id: str, root: Path) -> Path:
     return root
 
 
+CHECKPOINT_FILES = ["config.json", "model.safetensors", "README.md"]
+"""What a checkpoint push uploads (the optimizer state in ``training_state.pt`` stays local)."""
+
+
+def push_checkpoint(path: Path, repo_id: str, private: bool = False) -> str:
+    """Upload a policy checkpoint (a run folder stands for its ``pretrained_model/``)."""
+    from policies.checkpoint import CheckpointError, load_policy
+
+    folder = Path(path)
+    if (folder / "pretrained_model" / "config.json").exists():
+        folder = folder / "pretrained_model"
+    try:
+        actor = load_policy(folder)  # only a checkpoint that loads is shared
+    except CheckpointError as error:
+        raise HubError(str(error)) from error
+    if get_token() is None:
+        raise HubError("no Hugging Face token: run `huggingface-cli login` or set HF_TOKEN")
+    config = actor.config
+    card = (
+        f"---\ntags: [pta-rlhg, highway-env, {config.scenario}]\n---\n# {repo_id}\n\n"
+        f"A `{config.kind}` driving policy for the `{config.scenario}` scenario, trained with "
+        'pta-rlhg. Load it with `policies.checkpoint.load_policy("' + repo_id + '")`.\n'
+    )
+    (folder / "README.md").write_text(card)
+    from huggingface_hub import HfApi
+
+    try:
+        api = HfApi()
+        api.create_repo(repo_id, repo_type="model", private=private, exist_ok=True)
+        api.upload_folder(
+            repo_id=repo_id,
+            folder_path=folder,
+            repo_type="model",
+            allow_patterns=CHECKPOINT_FILES,
+        )
+    except Exception as error:  # noqa: BLE001 - network, auth and Hub errors alike
+        raise HubError(f"push of {folder} to {repo_id} failed: {error}") from error
+    return f"https://huggingface.co/{repo_id}"
+
+
 @dataclass
 class HubConfig:
     command: str = "push"
     """push or pull."""
     dataset: str = "datasets/overtake-demos"
     """The local dataset folder (pushed from, or pulled into)."""
+    checkpoint: str | None = None
+    """Push this policy checkpoint (run folder or checkpoint folder) instead of a dataset."""
     repo_id: str = ""
     """The Hub dataset id, ``user/name``."""
     private: bool = False
@@ -91,7 +137,10 @@ def main() -> None:
     if not config.repo_id:
         raise SystemExit("--repo_id=user/name is required")
     try:
-        if config.command == "push":
+        if config.command == "push" and config.checkpoint:
+            url = push_checkpoint(Path(config.checkpoint), config.repo_id, config.private)
+            print(f"pushed {config.checkpoint} to {url}")
+        elif config.command == "push":
             push(Path(config.dataset), config.repo_id, config.private)
             print(f"pushed {config.dataset} to https://huggingface.co/datasets/{config.repo_id}")
         elif config.command == "pull":

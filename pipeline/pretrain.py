@@ -24,10 +24,10 @@ from tqdm import tqdm
 
 from pipeline.offline_data import Transitions, load_transitions, split_episodes
 from pipeline.policy_eval import evaluate_policy, metrics
-from pipeline.protocol import scenario_of_task, evaluation_seeds
+from pipeline.protocol import evaluation_seeds, scenario_of_task
 from policies.checkpoint import save_pretrained
 from policies.config import KINDS, PolicyConfig
-from policies.networks import make_actor
+from policies.networks import make_actor, to_pixels
 
 CHECKPOINT = "pretrained_model"
 """Subfolder of a run that holds its checkpoint (LeRobot's name)."""
@@ -41,8 +41,8 @@ class PretrainConfig:
     """pta (TEBC: the Transformer-enabled actor) or cnn (the BC baseline)."""
     out: str = "outputs/overtake/pta-bc"
     """Run folder: checkpoint, loss curves, evaluation."""
-    steps: int = 2000
-    """Gradient steps."""
+    steps: int = 4000
+    """Gradient steps (4000 x 128 samples: about 3 min for PTA on 2 cores)."""
     batch_size: int = 128
     """Samples per step."""
     lr: float = 2e-4
@@ -57,11 +57,31 @@ class PretrainConfig:
     """Seeds the weights, the split, the batches and the test episodes."""
     threads: int = 2
     """torch CPU threads."""
+    shift: int = 4
+    """Random translation of the training frames by up to this many pixels (0: none). Not in the
+    paper: with 20 demonstrations the actor otherwise memorises exact pixel positions."""
+    keep_best: bool = True
+    """Save the weights of the lowest validation loss seen (early stopping), not the last ones."""
 
 
 def bc_loss(actor: torch.nn.Module, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     """Eq. 5: mean squared error between the policy's and the demonstrated action."""
     return torch.mean((actor(state) - action) ** 2)
+
+
+def random_shift(pixels: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """Translate each sample by up to ``pad`` pixels, edges repeated (DrQ-style augmentation)."""
+    if pad == 0:
+        return pixels
+    n, _, h, w = pixels.shape
+    padded = torch.nn.functional.pad(pixels, (pad, pad, pad, pad), mode="replicate")
+    dx = torch.randint(0, 2 * pad + 1, (n,), generator=generator)
+    dy = torch.randint(0, 2 * pad + 1, (n,), generator=generator)
+    rows = (dy[:, None] + torch.arange(h)[None])[:, None, :, None]
+    cols = (dx[:, None] + torch.arange(w)[None])[:, None, None, :]
+    batch = torch.arange(n)[:, None, None, None]
+    channel = torch.arange(pixels.shape[1])[None, :, None, None]
+    return padded[batch, channel, rows, cols]
 
 
 def validation_loss(actor: torch.nn.Module, data: Transitions, batch_size: int) -> float:
@@ -95,6 +115,8 @@ def pretrain(config: PretrainConfig) -> dict:
     )
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     rng = np.random.default_rng(config.seed)
+    shifts = torch.Generator().manual_seed(config.seed)
+    best_loss, best_step, best_weights = float("inf"), 0, None
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     board = SummaryWriter(out / "tensorboard")
@@ -103,9 +125,9 @@ def pretrain(config: PretrainConfig) -> dict:
     bar = tqdm(range(1, config.steps + 1), desc=f"pretrain {config.policy} on {root.name}")
     for step in bar:
         rows = rng.integers(0, len(train), size=config.batch_size)
-        loss = bc_loss(
-            actor, torch.from_numpy(train.state[rows]), torch.from_numpy(train.action[rows])
-        )
+        pixels = random_shift(to_pixels(torch.from_numpy(train.state[rows])), config.shift, shifts)
+        prediction = actor.forward_pixels(pixels)
+        loss = torch.mean((prediction - torch.from_numpy(train.action[rows])) ** 2)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -115,6 +137,9 @@ def pretrain(config: PretrainConfig) -> dict:
             val_loss = validation_loss(actor, val, 512)
             actor.train()
             board.add_scalar("bc/validation_loss", val_loss, step)
+            if val_loss < best_loss:
+                best_loss, best_step = val_loss, step
+                best_weights = {k: v.clone() for k, v in actor.state_dict().items()}
             curve.append({"step": step, "train_loss": loss.item(), "validation_loss": val_loss})
             bar.set_postfix(train=f"{loss.item():.4f}", val=f"{val_loss:.4f}")
     seconds = time.perf_counter() - start
@@ -123,6 +148,8 @@ def pretrain(config: PretrainConfig) -> dict:
         writer = csv.DictWriter(f, fieldnames=["step", "train_loss", "validation_loss"])
         writer.writeheader()
         writer.writerows(curve)
+    if config.keep_best and best_weights is not None:
+        actor.load_state_dict(best_weights)
     actor.eval()
     training_state = {
         "stage": "pretrain",
@@ -143,6 +170,8 @@ def pretrain(config: PretrainConfig) -> dict:
         "samples_per_s": config.steps * config.batch_size / seconds,
         "final_train_loss": curve[-1]["train_loss"],
         "final_validation_loss": curve[-1]["validation_loss"],
+        "kept_step": best_step if config.keep_best and best_weights is not None else config.steps,
+        "kept_validation_loss": best_loss,
     }
     if config.eval_episodes > 0:
         seeds = evaluation_seeds(config.seed, config.eval_episodes)

@@ -1,8 +1,8 @@
 """Seeds and the scenario a dataset belongs to: what keeps test episodes apart from training.
 
-Training episodes (recording, fine-tuning) are reset with seeds ``seed + k`` below
-:data:`TEST_SEED_BASE`; every evaluation uses seeds from :func:`evaluation_seeds`, at or above it, so no
-test episode ever replays a training episode's traffic.
+Training episodes (recording, fine-tuning) are reset with seeds below :data:`TEST_SEED_BASE`;
+every evaluation uses seeds from :func:`evaluation_seeds`, at or above it, so no test episode
+ever replays a training episode's traffic.
 """
 
 from __future__ import annotations

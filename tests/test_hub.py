@@ -78,3 +78,18 @@ def test_push_command_reports_the_error(dataset, tmp_path):
     )
     assert result.returncode != 0
     assert "Nothing local was changed" in result.stderr
+
+
+def test_checkpoint_push_checks_the_checkpoint_first_then_credentials(tmp_path, monkeypatch):
+    from pipeline.hub import push_checkpoint
+    from policies.checkpoint import save_pretrained
+    from policies.config import PolicyConfig
+    from policies.networks import make_actor
+
+    with pytest.raises(HubError, match="checkpoint"):
+        push_checkpoint(tmp_path / "nothing-here", "someone/policy")
+    save_pretrained(make_actor(PolicyConfig(kind="cnn")), tmp_path / "run" / "pretrained_model")
+    monkeypatch.delenv("HF_TOKEN", raising=False)
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "no-hf-home"))
+    with pytest.raises(HubError, match="token"):
+        push_checkpoint(tmp_path / "run", "someone/policy")

@@ -1,0 +1,182 @@
+"""Learner throughput of the PTA and CNN actors: BC samples/s and TD3 updates/s, in one run.
+
+    python -m evaluation.learner_bench --repeats=5 --batch=128
+
+A BC step is actor forward + backward + Adam on the MSE to a target action (Eq. 5-6). A TD3
+update is one :meth:`TD3Learner.update` (both critics, the delayed actor step every second call,
+soft target update) on a fixed random batch with some interventions. Each timed run lasts about
+``seconds``; runs are interleaved (PTA BC, PTA TD3, CNN BC, CNN TD3, then again) so that machine
+noise hits all alike, and the table reports the median of ``repeats`` runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+import torch
+import torch.nn.functional as F
+
+from policies.config import PolicyConfig
+from policies.cpu import keep_freed_memory
+from policies.networks import Actor, TwinCritic, make_actor
+from policies.td3 import TD3Config, TD3Learner
+
+
+@dataclass
+class LearnerBenchConfig:
+    repeats: int = 5
+    """Timed runs per measurement; the median is reported."""
+    batch: int = 128
+    """Minibatch size (Table I: 128)."""
+    seconds: float = 2.5
+    """Approximate length of one timed run."""
+    keep_freed_memory: bool = True
+    """Apply :func:`policies.cpu.keep_freed_memory` first, as the training programs do."""
+    json: str | None = "outputs/bench/learner.json"
+    """Where to write the results (None: print only)."""
+
+
+def random_batch(config: PolicyConfig, size: int, generator: torch.Generator) -> dict:
+    """A replay batch of uint8 states with random actions, rewards and 25% interventions."""
+    shape = (size, config.frames, config.height, config.width)
+    return {
+        "state": torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator),
+        "next_state": torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator),
+        "action": torch.rand(size, config.action_dim, generator=generator) * 2 - 1,
+        "reward": torch.randn(size, generator=generator),
+        "done": (torch.rand(size, generator=generator) < 0.05).float(),
+        "is_intervention": (torch.rand(size, generator=generator) < 0.25).float(),
+        "weight": torch.rand(size, generator=generator) + 0.5,
+    }
+
+
+def busy_cpu_seconds() -> float | None:
+    """CPU seconds all processes have spent busy since boot (Linux), or None."""
+    try:
+        with open("/proc/stat") as stat:
+            ticks = [int(field) for field in stat.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = ticks[3] + ticks[4]  # idle + iowait
+    return (sum(ticks) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+@dataclass
+class Run:
+    calls_per_s: float
+    page_faults_per_call: float
+    other_cores: float | None
+    """CPU cores other processes kept busy meanwhile: above ~0.05 the run was disturbed."""
+
+
+def timed_run(step: Callable[[], object], seconds: float, warmup: int = 3) -> Run:
+    """Calls of ``step`` per second over a run of about ``seconds``."""
+    for _ in range(warmup):
+        step()
+    busy, mine = busy_cpu_seconds(), sum(os.times()[:2])
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    calls, start = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - start) < seconds:
+        step()
+        calls += 1
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
+    others = None
+    if busy is not None:
+        others = (busy_cpu_seconds() - busy - (sum(os.times()[:2]) - mine)) / elapsed
+    return Run(calls / elapsed, faults / calls, others)
+
+
+def bc_step(actor: Actor, batch: dict) -> Callable[[], None]:
+    optimizer = torch.optim.Adam(actor.parameters(), lr=2e-4)
+
+    def step() -> None:
+        loss = F.mse_loss(actor(batch["state"]), batch["action"])
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    return step
+
+
+def bench_learner(
+    repeats: int = 5,
+    batch: int = 128,
+    seconds: float = 2.5,
+    configs: dict[str, PolicyConfig] | None = None,
+) -> list[dict]:
+    """One row per actor kind: median BC samples/s and TD3 updates/s over ``repeats`` runs."""
+    configs = configs or {kind: PolicyConfig(kind=kind) for kind in ("pta", "cnn")}
+    generator = torch.Generator().manual_seed(0)
+    steps = {}
+    for name, config in configs.items():
+        torch.manual_seed(0)
+        data = random_batch(config, batch, generator)
+        learner = TD3Learner(make_actor(config), TwinCritic(config), TD3Config(batch_size=batch))
+        steps[name] = (bc_step(make_actor(config), data), lambda ln=learner, d=data: ln.update(d))
+    runs: dict[str, dict[str, list[Run]]] = {name: {"bc": [], "td3": []} for name in configs}
+    for _ in range(repeats):
+        for name, (bc, td3) in steps.items():
+            runs[name]["bc"].append(timed_run(bc, seconds))
+            runs[name]["td3"].append(timed_run(td3, seconds))
+    rows = []
+    for name, config in configs.items():
+        bc, td3 = runs[name]["bc"], runs[name]["td3"]
+        others = [run.other_cores for run in bc + td3 if run.other_cores is not None]
+        rows.append(
+            {
+                "actor": name,
+                "tokens": config.tokens,
+                "d_model": config.d_model,
+                "bc_samples_per_s": batch * statistics.median(run.calls_per_s for run in bc),
+                "td3_updates_per_s": statistics.median(run.calls_per_s for run in td3),
+                "td3_page_faults_per_update": statistics.median(
+                    run.page_faults_per_call for run in td3
+                ),
+                "other_cores_max": max(others) if others else None,
+                "bc_samples_per_s_runs": [batch * run.calls_per_s for run in bc],
+                "td3_updates_per_s_runs": [run.calls_per_s for run in td3],
+                "batch": batch,
+                "repeats": repeats,
+                "threads": torch.get_num_threads(),
+            }
+        )
+    return rows
+
+
+def main() -> None:
+    config = draccus.parse(config_class=LearnerBenchConfig)
+    if config.keep_freed_memory:
+        keep_freed_memory()
+    rows = bench_learner(config.repeats, config.batch, config.seconds)
+    print(
+        f"learner throughput, batch {config.batch}, {torch.get_num_threads()} threads, "
+        f"keep_freed_memory={config.keep_freed_memory}, "
+        f"median of {config.repeats} runs of ~{config.seconds:g} s"
+    )
+    print("| actor | tokens x width | BC [samples/s] | TD3 [updates/s] | page faults/update |")
+    print("|---|---|---|---|---|")
+    for row in rows:
+        print(
+            f"| {row['actor']} | {row['tokens']} x {row['d_model']} | "
+            f"{row['bc_samples_per_s']:.0f} | {row['td3_updates_per_s']:.1f} | "
+            f"{row['td3_page_faults_per_update']:.0f} |"
+        )
+    disturbed = max((row["other_cores_max"] or 0.0) for row in rows)
+    if disturbed > 0.05:
+        print(f"\nwarning: other processes kept up to {disturbed:.2f} cores busy during a run")
+    if config.json:
+        path = Path(config.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(rows, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

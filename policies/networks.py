@@ -1,0 +1,241 @@
+"""Actor and critic networks (paper Section III-B, Fig. 1 (A)).
+
+Every network takes the policy state as a ``(B, frames, H, W)`` tensor of pixel values in
+[0, 255], uint8 or float (it is divided by 255 inside either way), and a ``(B, action_dim)``
+action where one is needed. Actions leave the actors through tanh, in [-1, 1].
+
+Speed notes (2-core CPU, measured by ``evaluation.learner_bench``): convolutions run in
+channels-last layout, whose oneDNN kernels take about half the time of the default layout for
+the backward pass here; the twin critics are computed as one network with grouped convolutions
+and batched matrix products, which is exactly two independent Q networks (no shared weights) at
+the cost of fewer, larger kernel calls.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from policies.config import PolicyConfig
+
+
+def to_pixels(state: torch.Tensor) -> torch.Tensor:
+    """uint8 or float pixel values in [0, 255] -> float32 in [0, 1], channels-last."""
+    pixels = state.to(torch.float32).mul_(1.0 / 255.0)
+    # Stacking the frames along a last axis is a faster route to channels-last than .contiguous().
+    return torch.stack(pixels.unbind(dim=1), dim=-1).permute(0, 3, 1, 2)
+
+
+class ConvEncoder(nn.Module):
+    """The 2-layer convolutional encoder: conv -> ReLU -> conv -> ReLU.
+
+    ``groups`` > 1 stacks that many independent encoders side by side in one module: the first
+    convolution's output channels are split between them (they all see the same input) and the
+    second convolution is grouped, so member ``g`` only ever sees its own channels.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        channels: tuple[int, int],
+        kernel_sizes: tuple[int, int],
+        strides: tuple[int, int],
+        groups: int = 1,
+    ) -> None:
+        super().__init__()
+        first, second = channels
+        self.first = nn.Conv2d(in_channels, groups * first, kernel_sizes[0], strides[0])
+        self.second = nn.Conv2d(
+            groups * first, groups * second, kernel_sizes[1], strides[1], groups=groups
+        )
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        """``(B, C, H, W)`` float pixels -> ``(B, groups * channels[1], rows, columns)``."""
+        return F.relu(self.second(F.relu(self.first(pixels))))
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    """Linear layers with ReLU between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for index, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        if index:
+            layers.append(nn.ReLU())
+        layers.append(nn.Linear(fan_in, fan_out))
+    return nn.Sequential(*layers)
+
+
+class TransformerBlock(nn.Module):
+    """One Transformer block as written in Eq. 2-4 of the paper.
+
+    ``Q, K, V = F W^q, F W^k, F W^v`` (Eq. 2, the three matrices stored as one ``(D, 3D)``
+    projection), ``h`` heads of ``softmax(Q K^T / sqrt(d_k)) V`` concatenated and multiplied by
+    ``W^O`` (Eq. 2-3), then ``F_out = MLP(MultiHead) + F_in`` (Eq. 4). Eq. 4 has one residual
+    connection, around attention and MLP together, and so has this block. A layer norm is applied
+    to the input before the projections (pre-norm): the tokens are unnormalised ReLU conv
+    features, and normalising them keeps the attention logits in range while the residual path
+    carries the features through unchanged.
+    """
+
+    def __init__(self, d_model: int, heads: int, ff_dim: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm = nn.LayerNorm(d_model)
+        self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.out = nn.Linear(d_model, d_model)
+        self.mlp = mlp([d_model, ff_dim, d_model])
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """``(B, M, D)`` -> ``(B, M, D)``."""
+        batch, count, width = tokens.shape
+        qkv = self.qkv(self.norm(tokens)).view(batch, count, 3, self.heads, width // self.heads)
+        query, key, value = qkv.permute(2, 0, 3, 1, 4)  # each (B, heads, M, d_k)
+        attended = F.scaled_dot_product_attention(query, key, value)
+        attended = attended.transpose(1, 2).reshape(batch, count, width)
+        return self.mlp(self.out(attended)) + tokens
+
+
+class Actor(nn.Module):
+    """Shared by both actors: conv encoder, then ``tokens``, then MLP decoder and tanh."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = ConvEncoder(
+            config.frames,
+            (config.conv_channels, config.d_model),
+            config.kernel_sizes,
+            config.strides,
+        )
+        self.decoder = mlp([config.tokens * config.d_model, *config.hidden, config.action_dim])
+        # Small last layer, as in DDPG: the untrained actor starts near the zero action.
+        last = self.decoder[-1]
+        nn.init.uniform_(last.weight, -3e-3, 3e-3)
+        nn.init.zeros_(last.bias)
+
+    def tokens(self, features: torch.Tensor) -> torch.Tensor:
+        """``(B, D, rows, columns)`` conv features -> ``(B, M, D)`` tokens after any mixing."""
+        raise NotImplementedError
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        """``(B, frames, H, W)`` state in [0, 255] -> ``(B, action_dim)`` actions in [-1, 1]."""
+        return self.forward_pixels(to_pixels(state))
+
+    def forward_pixels(self, pixels: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` on a state already converted by :func:`to_pixels`."""
+        tokens = self.tokens(self.encoder(pixels))
+        return torch.tanh(self.decoder(tokens.flatten(1)))
+
+    @classmethod
+    def from_pretrained(cls, path_or_repo_id: str, **expected) -> Actor:
+        """Load a saved actor of this class; see :func:`policies.checkpoint.load_policy`."""
+        from policies.checkpoint import CheckpointError, load_policy  # it imports this module
+
+        actor = load_policy(path_or_repo_id, **expected)
+        if not isinstance(actor, cls):
+            raise CheckpointError(
+                f"{path_or_repo_id} holds a {type(actor).__name__}, not a {cls.__name__}"
+            )
+        return actor
+
+
+class PTAActor(Actor):
+    """The paper's Transformer-enabled actor: one token per position of the conv feature map,
+    a learned positional encoding, ``layers`` Transformer blocks, then the MLP decoder."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__(config)
+        self.position = nn.Parameter(torch.zeros(1, config.tokens, config.d_model))
+        nn.init.trunc_normal_(self.position, std=0.02)
+        self.blocks = nn.Sequential(
+            *(
+                TransformerBlock(config.d_model, config.heads, config.ff_dim)
+                for _ in range(config.layers)
+            )
+        )
+
+    def tokens(self, features: torch.Tensor) -> torch.Tensor:
+        tokens = features.flatten(2).transpose(1, 2)  # (B, M, D), row-major positions
+        return self.blocks(tokens + self.position)
+
+
+class CNNActor(Actor):
+    """The BC / vanilla-TD3 baseline actor: the same encoder and decoder, no Transformer."""
+
+    def tokens(self, features: torch.Tensor) -> torch.Tensor:
+        return features.flatten(2).transpose(1, 2)
+
+
+ACTORS: dict[str, type[Actor]] = {"pta": PTAActor, "cnn": CNNActor}
+
+
+def make_actor(config: PolicyConfig) -> Actor:
+    """The actor of ``config.kind`` with freshly initialised weights."""
+    return ACTORS[config.kind](config)
+
+
+class BatchedLinear(nn.Module):
+    """``members`` independent linear layers applied to ``(members, B, fan_in)`` in one bmm.
+
+    Initialised like ``nn.Linear`` (uniform in +-1/sqrt(fan_in)), each member on its own.
+    """
+
+    def __init__(self, members: int, fan_in: int, fan_out: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(fan_in)
+        self.weight = nn.Parameter(torch.empty(members, fan_in, fan_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(members, 1, fan_out).uniform_(-bound, bound))
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, inputs, self.weight)
+
+
+class TwinCritic(nn.Module):
+    """TD3's two critics Q1(s, a) and Q2(s, a), each a conv encoder and an MLP on
+    [features, action]. The two share no weights; they are stored as member 0 and 1 of grouped
+    layers so that both are computed in the same kernel calls."""
+
+    members = 2
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = ConvEncoder(
+            config.frames,
+            config.critic_channels,
+            config.kernel_sizes,
+            config.strides,
+            groups=self.members,
+        )
+        rows, columns = config.feature_map
+        sizes = [config.critic_channels[1] * rows * columns + config.action_dim]
+        sizes += [*config.critic_hidden, 1]
+        self.layers = nn.ModuleList(
+            BatchedLinear(self.members, fan_in, fan_out)
+            for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True)
+        )
+
+    def features(self, pixels: torch.Tensor) -> torch.Tensor:
+        """:func:`to_pixels` output -> ``(2, B, F)`` conv features of each critic."""
+        encoded = self.encoder(pixels)  # (B, 2 * C, rows, columns)
+        batch = encoded.shape[0]
+        return encoded.reshape(batch, self.members, -1).transpose(0, 1)
+
+    def head(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``(2, B, F)`` features and ``(B, A)`` action -> ``(2, B)`` Q values."""
+        action = action.to(features.dtype).expand(self.members, *action.shape)
+        hidden = torch.cat([features, action], dim=-1)
+        for index, layer in enumerate(self.layers):
+            if index:
+                hidden = F.relu(hidden)
+            hidden = layer(hidden)
+        return hidden.squeeze(-1)
+
+    def forward(
+        self, state: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q1(s, a) and Q2(s, a), each ``(B,)``, for a ``(B, frames, H, W)`` state in [0, 255]."""
+        q1, q2 = self.head(self.features(to_pixels(state)), action)
+        return q1, q2

@@ -1,0 +1,256 @@
+"""TD3 with human guidance (paper Section III-C/D, Algorithm 1), hyperparameters of Table I.
+
+One :meth:`TD3Learner.update` is one pass of Algorithm 1's update lines on a sampled batch:
+
+- critics: ``y = r + gamma (1 - done) min_i Q'_i(s', clip(pi'(s') + clip(N(0, sigma), -c, c)))``
+  (Eq. 8-9) and ``sum_i mean(w (y - Q_i(s, a))^2)`` on the executed action ``a``, which is the
+  human's ``a^H`` wherever the human intervened (Eq. 10/14), weighted by the prioritized-replay
+  importance weights ``w``;
+- every ``policy_delay``-th update ("if delay end"): the actor on
+  ``mean(-Q1(s, pi(s)) + I w_I ||a - pi(s)||^2)`` (Eq. 15, with the squared error of the Hug-RL
+  code; ``human_guidance=False`` drops the second term: plain TD3, Eq. 11), then the soft target
+  update of Eq. 12 for actor and critics.
+
+Reward shaping (Eq. 16) happens where transitions are stored, not here: ``reward`` is used as is.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from policies.networks import Actor, TwinCritic, to_pixels
+
+
+@dataclass
+class TD3Config:
+    batch_size: int = 128
+    """Minibatch size (Table I)."""
+    gamma: float = 0.95
+    """Discount factor (Table I)."""
+    tau: float = 1e-3
+    """Soft target update factor (Table I)."""
+    actor_lr: float = 2e-4
+    """Actor learning rate: Table I gives 2e-4 from scratch, 2e-6 when fine-tuning a BC actor."""
+    critic_lr: float = 5e-4
+    """Critic learning rate (Table I, both settings)."""
+    lr_decay: float = 0.996
+    """Factor applied to both learning rates by each :meth:`TD3Learner.decay_lr` (per episode)."""
+    policy_noise: float = 0.2
+    """sigma of the target policy smoothing noise (Eq. 9)."""
+    noise_clip: float = 0.5
+    """c: the smoothing noise is clipped to [-c, c] (Eq. 9)."""
+    policy_delay: int = 2
+    """Critic updates per actor and target update."""
+    human_guidance: bool = True
+    """Add the supervised term of Eq. 15 on intervention samples; False gives plain TD3."""
+    w_intervention: float = 1.0
+    """w_I of Eq. 15. Actions live in [-1, 1], so the squared error is at most 4 and typically
+    0.01-0.5, the same order as the Q changes the -Q term asks for at gamma 0.95 with the
+    scenarios' rewards: 1.0 lets human actions pull the actor without drowning the critic."""
+    actor_warmup: int = 0
+    """Critic updates before the first actor step. A fresh critic's action gradient is noise;
+    followed by a pretrained actor it undoes the pretraining (measured: README)."""
+    exploration_noise: float = 0.1
+    """Std of the Gaussian noise the caller adds to actions while collecting (``act``)."""
+    seed: int = 0
+    """Seed of the learner's own generator for the target policy noise."""
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1 or self.policy_delay < 1:
+            raise ValueError("batch_size and policy_delay must be at least 1")
+        if not 0.0 <= self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"need 0 <= gamma <= 1 and 0 < tau <= 1, got {self.gamma}, {self.tau}")
+        if min(self.actor_lr, self.critic_lr, self.lr_decay) <= 0.0:
+            raise ValueError("learning rates and lr_decay must be positive")
+        if min(self.policy_noise, self.noise_clip, self.w_intervention) < 0.0:
+            raise ValueError("policy_noise, noise_clip and w_intervention must be non-negative")
+
+
+BATCH_KEYS = ("state", "action", "reward", "next_state", "done", "is_intervention", "weight")
+"""What :meth:`TD3Learner.update` reads from a batch (``weight`` is optional)."""
+
+
+def per_sample(batch: dict[str, torch.Tensor], key: str, size: int) -> torch.Tensor:
+    """``batch[key]`` as a float ``(B,)`` vector; a ``(B, 1)`` column is accepted, since a
+    silently broadcast ``(B, 1) - (B,)`` would give a ``(B, B)`` loss."""
+    value = batch[key].float()
+    if value.numel() != size:
+        raise ValueError(f"batch[{key!r}] has shape {tuple(value.shape)}, expected ({size},)")
+    return value.reshape(size)
+
+
+def frozen_copy(module: torch.nn.Module) -> torch.nn.Module:
+    """A target network: a copy that never receives gradients."""
+    return copy.deepcopy(module).requires_grad_(False)
+
+
+class TD3Learner:
+    """Actor, twin critics, their targets and optimizers.
+
+    After each :meth:`update`, ``td_errors`` holds the per-sample ``|y - Q|`` (mean over the two
+    critics, as a ``(B,)`` float32 numpy array, before the step) for prioritized replay.
+    """
+
+    def __init__(self, actor: Actor, critic: TwinCritic, config: TD3Config | None = None) -> None:
+        self.config = config or TD3Config()
+        self.actor, self.critic = actor, critic
+        self.actor_target, self.critic_target = frozen_copy(actor), frozen_copy(critic)
+        self.actor_optimizer = torch.optim.Adam(actor.parameters(), lr=self.config.actor_lr)
+        self.critic_optimizer = torch.optim.Adam(critic.parameters(), lr=self.config.critic_lr)
+        self.device = next(actor.parameters()).device
+        self.generator = torch.Generator(device=self.device).manual_seed(self.config.seed)
+        self.updates = 0
+        self.td_errors = np.zeros(0, dtype=np.float32)
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One critic step, and every ``policy_delay``-th call an actor step and target update.
+
+        ``batch`` (tensors or numpy arrays; other keys are ignored): ``state``/``next_state``
+        (B, frames, H, W) pixel values in [0, 255], ``action`` (B, A) as executed, ``reward``
+        (B,) already shaped, ``done`` (B,) terminal (not time-limit) flags, ``is_intervention``
+        (B,), optional ``weight`` (B,) importance-sampling weights.
+
+        Returns ``critic_loss`` (both critics' weighted squared TD errors, summed: their
+        parameters are disjoint, so this is each critic minimising its own Eq. 14), ``q1_mean``,
+        ``q2_mean``, ``target_mean``, ``td_error_mean``, ``actor_updated`` (0 or 1) and, on actor
+        steps, ``actor_loss``. The per-sample TD errors are left in ``self.td_errors``.
+        """
+        batch = {
+            key: torch.as_tensor(batch[key]).to(self.device) for key in BATCH_KEYS if key in batch
+        }
+        size = batch["state"].shape[0]
+        # Each state is converted once and shared by the networks that read it.
+        pixels, next_pixels = to_pixels(batch["state"]), to_pixels(batch["next_state"])
+        action = batch["action"].float().reshape(size, -1)
+        reward, done = per_sample(batch, "reward", size), per_sample(batch, "done", size)
+        is_intervention = per_sample(batch, "is_intervention", size)
+        weight = per_sample(batch, "weight", size) if "weight" in batch else torch.ones_like(reward)
+
+        target = self.critic_target_value(next_pixels, reward, done)
+        q1, q2 = self.critic.head(self.critic.features(pixels), action)
+        critic_loss = (weight * ((target - q1) ** 2 + (target - q2) ** 2)).mean()
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        self.updates += 1
+        self.td_errors = (0.5 * ((target - q1).abs() + (target - q2).abs())).detach().cpu().numpy()
+
+        metrics = {
+            "critic_loss": critic_loss.item(),
+            "q1_mean": q1.mean().item(),
+            "q2_mean": q2.mean().item(),
+            "target_mean": target.mean().item(),
+            "td_error_mean": float(self.td_errors.mean()),
+            "actor_updated": 0.0,
+        }
+        if self.updates % self.config.policy_delay == 0:
+            if self.updates > self.config.actor_warmup:
+                actor_loss = self.actor_loss_on_pixels(pixels, action, is_intervention)
+                self.actor_optimizer.zero_grad(set_to_none=True)
+                actor_loss.backward(inputs=list(self.actor.parameters()))
+                self.actor_optimizer.step()
+                metrics["actor_loss"] = actor_loss.item()
+                metrics["actor_updated"] = 1.0
+            self.soft_update()
+        return metrics
+
+    @torch.no_grad()
+    def critic_target_value(
+        self, next_pixels: torch.Tensor, reward: torch.Tensor, done: torch.Tensor
+    ) -> torch.Tensor:
+        """``y`` of Eq. 8 with the clipped target policy noise of Eq. 9, ``(B,)``."""
+        next_action = self.actor_target.forward_pixels(next_pixels)
+        clip = self.config.noise_clip
+        noise = torch.randn(next_action.shape, generator=self.generator, device=self.device)
+        noise = (noise * self.config.policy_noise).clamp(-clip, clip)
+        next_action = (next_action + noise).clamp(-1.0, 1.0)
+        q1, q2 = self.critic_target.head(self.critic_target.features(next_pixels), next_action)
+        return reward + self.config.gamma * (1.0 - done) * torch.minimum(q1, q2)
+
+    def actor_loss(
+        self, state: torch.Tensor, action: torch.Tensor, is_intervention: torch.Tensor
+    ) -> torch.Tensor:
+        """Eq. 15: ``mean(-Q1(s, pi(s)) + I w_I ||a - pi(s)||^2)`` for a state in [0, 255]."""
+        return self.actor_loss_on_pixels(to_pixels(state), action, is_intervention)
+
+    def actor_loss_on_pixels(
+        self, pixels: torch.Tensor, action: torch.Tensor, is_intervention: torch.Tensor
+    ) -> torch.Tensor:
+        """:meth:`actor_loss` on a state already converted by :func:`to_pixels`.
+
+        The critic's conv features do not depend on the actor, so they are computed without
+        autograd; only the critic's MLP head is differentiated (for the action's gradient).
+        """
+        policy_action = self.actor.forward_pixels(pixels)
+        with torch.no_grad():
+            features = self.critic.features(pixels)
+        q1 = self.critic.head(features, policy_action)[0]
+        loss = -q1.mean()
+        if self.config.human_guidance:
+            squared_error = ((action.to(policy_action.dtype) - policy_action) ** 2).sum(dim=-1)
+            guided = is_intervention.to(policy_action.dtype) * squared_error
+            loss = loss + self.config.w_intervention * guided.mean()
+        return loss
+
+    @torch.no_grad()
+    def soft_update(self) -> None:
+        """Eq. 12: ``theta' <- tau theta + (1 - tau) theta'`` for actor and critics."""
+        for online, target in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
+            for parameter, target_parameter in zip(
+                online.parameters(), target.parameters(), strict=True
+            ):
+                target_parameter.lerp_(parameter, self.config.tau)
+
+    def act(
+        self, state: np.ndarray, noise_std: float = 0.0, rng: np.random.Generator | None = None
+    ) -> np.ndarray:
+        """``pi(s)`` plus optional Gaussian exploration noise, clipped to [-1, 1].
+
+        ``state`` is one ``(frames, H, W)`` uint8 state (returns ``(A,)``) or a batch of them
+        (returns ``(B, A)``).
+        """
+        single = state.ndim == 3
+        with torch.inference_mode():
+            pixels = torch.as_tensor(state, device=self.device)
+            action = self.actor(pixels[None] if single else pixels).cpu().numpy()
+        if noise_std > 0.0:
+            rng = rng if rng is not None else np.random.default_rng()
+            action = action + rng.normal(0.0, noise_std, size=action.shape)
+        action = np.clip(action, -1.0, 1.0).astype(np.float32)
+        return action[0] if single else action
+
+    def decay_lr(self) -> None:
+        """Multiply both learning rates by ``lr_decay`` (Table I: once per episode)."""
+        for optimizer in (self.actor_optimizer, self.critic_optimizer):
+            for group in optimizer.param_groups:
+                group["lr"] *= self.config.lr_decay
+
+    def state_dict(self) -> dict:
+        """Everything needed to resume: networks, targets, optimizers, counter, noise generator."""
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "updates": self.updates,
+            "generator": self.generator.get_state(),
+            "config": asdict(self.config),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.actor_target.load_state_dict(state["actor_target"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        # Optimizers keep the given moment tensors rather than copying them: copy, so that a
+        # state_dict taken from a live learner is not shared with it.
+        self.actor_optimizer.load_state_dict(copy.deepcopy(state["actor_optimizer"]))
+        self.critic_optimizer.load_state_dict(copy.deepcopy(state["critic_optimizer"]))
+        self.updates = int(state["updates"])
+        self.generator.set_state(state["generator"])

@@ -1,0 +1,158 @@
+"""TD3 with human guidance: the losses of Eq. 14-15, target updates (Eq. 12), learning, resuming."""
+
+import numpy as np
+import pytest
+import torch
+
+from policies import PolicyConfig, TD3Config, TD3Learner, TwinCritic, make_actor
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny batches gain nothing from a second thread, and two OpenMP threads stall badly when
+    another process holds one of this machine's two cores (tests run beside recordings)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_learner(seed: int = 0, kind: str = "pta", **td3) -> TD3Learner:
+    torch.manual_seed(seed)
+    config = PolicyConfig(kind=kind)
+    return TD3Learner(make_actor(config), TwinCritic(config), TD3Config(seed=seed, **td3))
+
+
+def make_batch(size: int = 16, seed: int = 0, interventions: float = 0.5) -> dict:
+    generator = torch.Generator().manual_seed(seed)
+    shape = (size, 2, 45, 80)
+    return {
+        "state": torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator),
+        "next_state": torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator),
+        "action": torch.rand(size, 1, generator=generator) * 2 - 1,
+        "reward": torch.randn(size, generator=generator),
+        "done": torch.rand(size, generator=generator) < 0.1,
+        "is_intervention": torch.rand(size, generator=generator) < interventions,
+    }
+
+
+def q1_of_policy(learner: TD3Learner, state: torch.Tensor) -> torch.Tensor:
+    return learner.critic(state, learner.actor(state))[0]
+
+
+def test_actor_loss_is_minus_q1_without_interventions():
+    learner = make_learner()
+    batch = make_batch(interventions=0.0)
+    loss = learner.actor_loss(batch["state"], batch["action"], batch["is_intervention"])
+    torch.testing.assert_close(loss, -q1_of_policy(learner, batch["state"]).mean())
+
+
+def test_interventions_add_the_supervised_term_of_eq_15():
+    learner = make_learner(w_intervention=0.7)
+    batch = make_batch(interventions=0.5)
+    state, action, guided = batch["state"], batch["action"], batch["is_intervention"]
+    assert 0 < guided.sum() < len(guided)
+    loss = learner.actor_loss(state, action, guided)
+    policy_action = learner.actor(state)
+    supervised = (guided.float() * ((action - policy_action) ** 2).sum(-1)).mean()
+    expected = -q1_of_policy(learner, state).mean() + 0.7 * supervised
+    torch.testing.assert_close(loss, expected)
+    # Plain TD3 (human_guidance off) ignores the interventions.
+    plain = make_learner(human_guidance=False)
+    torch.testing.assert_close(
+        plain.actor_loss(state, action, guided), -q1_of_policy(plain, state).mean()
+    )
+
+
+def test_critic_loss_falls_on_a_fixed_batch():
+    learner = make_learner(critic_lr=1e-3)
+    batch = make_batch(size=32)
+    losses = [learner.update(batch)["critic_loss"] for _ in range(50)]
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5])
+    assert learner.updates == 50
+    assert learner.td_errors.shape == (32,) and learner.td_errors.dtype == np.float32
+
+
+def test_targets_move_by_tau_on_actor_steps_only():
+    learner = make_learner(tau=0.1)
+    batch = make_batch()
+    before = [p.clone() for p in learner.critic_target.parameters()]
+    first = learner.update(batch)
+    assert first["actor_updated"] == 0.0 and "actor_loss" not in first
+    for old, new in zip(before, learner.critic_target.parameters(), strict=True):
+        assert torch.equal(old, new)
+    actor_before = [p.clone() for p in learner.actor_target.parameters()]
+    second = learner.update(batch)
+    assert second["actor_updated"] == 1.0 and "actor_loss" in second
+    pairs = [
+        (before, learner.critic_target, learner.critic),
+        (actor_before, learner.actor_target, learner.actor),
+    ]
+    for old_target, target, online in pairs:
+        for old, new, current in zip(
+            old_target, target.parameters(), online.parameters(), strict=True
+        ):
+            torch.testing.assert_close(new, 0.9 * old + 0.1 * current)
+
+
+def test_importance_weights_scale_the_critic_loss():
+    learner = make_learner()
+    batch = make_batch()
+    critic_before = [p.clone() for p in learner.critic.parameters()]
+    metrics = learner.update({**batch, "weight": torch.zeros(16)})
+    assert metrics["critic_loss"] == 0.0
+    for old, new in zip(critic_before, learner.critic.parameters(), strict=True):
+        assert torch.equal(old, new)
+    with pytest.raises(ValueError, match="weight"):
+        learner.update({**batch, "weight": torch.ones(15)})
+
+
+def test_same_seed_gives_identical_parameters():
+    def train() -> list[torch.Tensor]:
+        learner = make_learner(seed=3)
+        for step in range(4):
+            learner.update(make_batch(seed=step))
+        return [
+            p.detach().clone() for p in [*learner.actor.parameters(), *learner.critic.parameters()]
+        ]
+
+    for first, second in zip(train(), train(), strict=True):
+        assert torch.equal(first, second)
+
+
+def test_resuming_from_state_dict_continues_identically():
+    learner = make_learner(kind="cnn")
+    for step in range(3):
+        learner.update(make_batch(seed=step))
+    learner.decay_lr()
+    resumed = make_learner(seed=9, kind="cnn")
+    resumed.load_state_dict(learner.state_dict())
+    assert resumed.updates == 3
+    assert resumed.actor_optimizer.param_groups[0]["lr"] == pytest.approx(2e-4 * 0.996)
+    for step in range(3, 5):
+        learner.update(make_batch(seed=step))
+        resumed.update(make_batch(seed=step))
+    for first, second in zip(
+        learner.actor_target.parameters(), resumed.actor_target.parameters(), strict=True
+    ):
+        assert torch.equal(first, second)
+
+
+def test_act_returns_clipped_actions():
+    learner = make_learner()
+    state = make_batch(size=3)["state"].numpy()
+    single = learner.act(state[0])
+    assert single.shape == (1,) and single.dtype == np.float32
+    batch = learner.act(state, noise_std=5.0, rng=np.random.default_rng(0))
+    assert batch.shape == (3, 1) and np.abs(batch).max() <= 1.0
+    again = learner.act(state, noise_std=5.0, rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(batch, again)
+    np.testing.assert_allclose(learner.act(state)[0], single, rtol=1e-5, atol=1e-6)
+
+
+def test_decay_lr_multiplies_both_learning_rates():
+    learner = make_learner(actor_lr=2e-6)
+    learner.decay_lr()
+    learner.decay_lr()
+    assert learner.actor_optimizer.param_groups[0]["lr"] == pytest.approx(2e-6 * 0.996**2)
+    assert learner.critic_optimizer.param_groups[0]["lr"] == pytest.approx(5e-4 * 0.996**2)
