@@ -187,10 +187,52 @@ def bench_recording(config: BenchConfig, episodes: int = 20) -> dict:
     }
 
 
+def bench_bc_data(config: BenchConfig, episodes: int = 4) -> dict:
+    """Frames/s of the two ways to get 2-frame policy states out of a LeRobot dataset: lerobot's
+    ``delta_timestamps`` per item (then grayscale), or decoding it once into memory
+    (``pipeline.offline_data.load_transitions``), on a freshly recorded dataset."""
+    import tempfile
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from pipeline.offline_data import load_transitions
+    from pipeline.record import RecordConfig, record
+    from scenarios.state import policy_state
+
+    per_item, preload = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "bench-demos"
+        record(RecordConfig(scenario="overtake", episodes=episodes, dataset=str(root)))
+        for _ in range(config.repeats):
+            dataset = LeRobotDataset(
+                "local/bench-demos", root=root, delta_timestamps={"observation.image": [-0.2, 0.0]}
+            )
+            start = time.perf_counter()
+            for i in range(len(dataset)):
+                frames = (dataset[i]["observation.image"] * 255).round().byte()
+                policy_state(*frames.permute(0, 2, 3, 1).numpy())
+            per_item.append(len(dataset) / (time.perf_counter() - start))
+            start = time.perf_counter()
+            n = len(load_transitions(root))
+            preload.append(n / (time.perf_counter() - start))
+    return {
+        "delta_timestamps_frames_per_s": statistics.median(per_item),
+        "preload_frames_per_s": statistics.median(preload),
+        "frames": n,
+        "repeats": config.repeats,
+    }
+
+
 def main() -> None:
     config = draccus.parse(config_class=BenchConfig)
     rows = bench_simulators(config)
     recording = bench_recording(config)
+    bc_data = bench_bc_data(config)
+    from evaluation.learner_bench import bench_learner, format_table
+    from policies.cpu import keep_freed_memory
+
+    keep_freed_memory()
+    learner = bench_learner(config.repeats)
     print(f"simulator throughput, zero action, median of {config.repeats} x {config.steps} steps")
     print(
         "| scenario | ours [steps/s] | raw highway-env [steps/s] | overhead | resets/s ours / raw |"
@@ -210,10 +252,24 @@ def main() -> None:
         f"{recording['driving_frames_per_s']:.1f} frames/s while driving "
         f"({recording['slowdown_while_driving']:.1%} slower)"
     )
+    print(
+        f"\nBC data path ({bc_data['frames']} frames, median of {bc_data['repeats']}): "
+        f"{bc_data['delta_timestamps_frames_per_s']:.0f} frames/s through lerobot's "
+        f"delta_timestamps, {bc_data['preload_frames_per_s']:.0f} frames/s decoded once "
+        "into memory (pipeline.offline_data)"
+    )
+    print(f"\nlearner, batch 128, median of {config.repeats} runs")
+    print(format_table(learner))
     if config.json:
         path = Path(config.json)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({"simulator": rows, "recording": recording}, indent=2) + "\n")
+        results = {
+            "simulator": rows,
+            "recording": recording,
+            "bc_data": bc_data,
+            "learner": learner,
+        }
+        path.write_text(json.dumps(results, indent=2, default=str) + "\n")
 
 
 if __name__ == "__main__":

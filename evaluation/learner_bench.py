@@ -151,6 +151,20 @@ def bench_learner(
     return rows
 
 
+def format_table(rows: list[dict]) -> str:
+    lines = [
+        "| actor | tokens x width | BC [samples/s] | TD3 [updates/s] | page faults/update |",
+        "|---|---|---|---|---|",
+    ]
+    for row in rows:
+        lines.append(
+            f"| {row['actor']} | {row['tokens']} x {row['d_model']} | "
+            f"{row['bc_samples_per_s']:.0f} | {row['td3_updates_per_s']:.1f} | "
+            f"{row['td3_page_faults_per_update']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
 def main() -> None:
     config = draccus.parse(config_class=LearnerBenchConfig)
     if config.keep_freed_memory:
@@ -161,14 +175,7 @@ def main() -> None:
         f"keep_freed_memory={config.keep_freed_memory}, "
         f"median of {config.repeats} runs of ~{config.seconds:g} s"
     )
-    print("| actor | tokens x width | BC [samples/s] | TD3 [updates/s] | page faults/update |")
-    print("|---|---|---|---|---|")
-    for row in rows:
-        print(
-            f"| {row['actor']} | {row['tokens']} x {row['d_model']} | "
-            f"{row['bc_samples_per_s']:.0f} | {row['td3_updates_per_s']:.1f} | "
-            f"{row['td3_page_faults_per_update']:.0f} |"
-        )
+    print(format_table(rows))
     disturbed = max((row["other_cores_max"] or 0.0) for row in rows)
     if disturbed > 0.05:
         print(f"\nwarning: other processes kept up to {disturbed:.2f} cores busy during a run")

@@ -48,6 +48,7 @@ from pipeline.rollout import run_episode
 from pipeline.writer import SUMMARIES, EpisodeWriter, wait_for_writer
 from policies.checkpoint import CheckpointError, load_policy, load_training_state, save_pretrained
 from policies.config import PolicyConfig
+from policies.cpu import keep_freed_memory
 from policies.networks import TwinCritic, make_actor
 from policies.td3 import TD3Config, TD3Learner
 from scenarios import ENV_IDS
@@ -218,6 +219,7 @@ def finetune(config: FinetuneConfig) -> dict:
     check_training_seed(episode_seed(config.seed, 0), config.episodes)
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
+    keep_freed_memory()  # process-wide: glibc keeps freed batch memory for reuse
     out = Path(config.out)
     run_id = str(out.resolve())
     learner = build_learner(config, method)

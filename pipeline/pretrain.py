@@ -27,6 +27,7 @@ from pipeline.policy_eval import evaluate_policy, metrics
 from pipeline.protocol import evaluation_seeds, scenario_of_task
 from policies.checkpoint import save_pretrained
 from policies.config import KINDS, PolicyConfig
+from policies.cpu import keep_freed_memory
 from policies.networks import make_actor, to_pixels
 
 CHECKPOINT = "pretrained_model"
@@ -101,6 +102,7 @@ def pretrain(config: PretrainConfig) -> dict:
         raise ValueError(f"unknown policy {config.policy!r}; choose one of {list(KINDS)}")
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
+    keep_freed_memory()  # process-wide: glibc keeps freed batch memory for reuse
     root = Path(config.dataset)
     transitions = load_transitions(root)
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
