@@ -11,7 +11,7 @@ SCENARIO ?= overtake
 DRIVER ?= expert
 
 .PHONY: install demo test lint bench drive scenario-table record mcap-summary push pull clean \
-	pretrain finetune
+	pretrain finetune evaluate
 
 install: $(STAMP)
 
@@ -60,6 +60,13 @@ finetune: install
 		--dataset=$(DATASET) --episodes=$(FT_EPISODES) --seed=$(SEED) --guide=$(GUIDE) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/$(SCENARIO)/$(METHOD)-s$(SEED)) \
 		$(if $(filter 1 true yes,$(RESUME)),--resume=true)
+
+## The paper's test protocol (no guidance, density 0.6-0.8, blind spot, disjoint seeds):
+## make evaluate CHECKPOINT=outputs/overtake/pta-bc EPISODES=50 SEEDS=3 OUT=outputs/eval/overtake-pta-bc
+SEEDS ?= 3
+evaluate: install
+	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) \
+		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/eval/$(notdir $(CHECKPOINT)))
 
 ## Share a dataset or a checkpoint on the Hugging Face Hub, or bring a dataset into datasets/:
 ## make push DATASET=datasets/overtake-demos REPO_ID=user/name   make push CHECKPOINT=outputs/overtake/pta-bc REPO_ID=user/name

@@ -41,7 +41,7 @@ from pipeline.offline_data import (
     shaped_reward,
     transitions_from_frames,
 )
-from pipeline.protocol import check_training_seed
+from pipeline.protocol import check_training_seed, checkpoint_folder
 from pipeline.record import RecordConfig, make_guide, write_card
 from pipeline.replay import ReplayBuffer
 from pipeline.rollout import run_episode
@@ -147,18 +147,12 @@ def episode_seed(seed: int, episode: int) -> int:
     return 1000 * (seed + 1) + episode
 
 
-def resolve_checkpoint(path: str | Path) -> str:
-    """A run folder stands for its checkpoint."""
-    local = Path(path)
-    return str(local / CHECKPOINT) if (local / CHECKPOINT / "config.json").exists() else str(path)
-
-
 def build_learner(config: FinetuneConfig, method: Method) -> TD3Learner:
     td3 = config.td3
     if method.pretrained:
         if config.init is None:
             raise ValueError(f"method {config.method} fine-tunes a pretrained actor: give --init")
-        actor = load_policy(resolve_checkpoint(config.init), scenario=config.scenario)
+        actor = load_policy(checkpoint_folder(config.init), scenario=config.scenario)
         if actor.config.kind != method.policy:
             raise CheckpointError(
                 f"{config.init} holds a {actor.config.kind} actor; {config.method} needs "

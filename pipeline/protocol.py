@@ -7,6 +7,8 @@ ever replays a training episode's traffic.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from scenarios.left_turn import LeftTurnEnv
 from scenarios.overtake import OvertakeEnv
 
@@ -39,3 +41,12 @@ def scenario_of_task(task: str) -> str:
         if known == task:
             return scenario
     raise ValueError(f"no scenario writes the task {task!r}")
+
+
+def checkpoint_folder(path: str | Path) -> str:
+    """A run folder (``outputs/...``) stands for its ``pretrained_model/`` checkpoint; anything
+    else (a checkpoint folder, a Hub id) is returned as it is."""
+    local = Path(path)
+    if (local / "pretrained_model" / "config.json").exists():
+        return str(local / "pretrained_model")
+    return str(path)

@@ -4,11 +4,11 @@ Every network takes the policy state as a ``(B, frames, H, W)`` tensor of pixel 
 [0, 255], uint8 or float (it is divided by 255 inside either way), and a ``(B, action_dim)``
 action where one is needed. Actions leave the actors through tanh, in [-1, 1].
 
-Speed notes (2-core CPU, measured by ``evaluation.learner_bench``): convolutions run in
-channels-last layout, whose oneDNN kernels take about half the time of the default layout for
-the backward pass here; the twin critics are computed as one network with grouped convolutions
-and batched matrix products, which is exactly two independent Q networks (no shared weights) at
-the cost of fewer, larger kernel calls.
+Speed notes (2-core CPU; CPU time of one TD3 update at batch 128 on one thread, median of 5
+runs): the state is fed to the convolutions in channels-last layout, whose oneDNN kernels make
+the update 13% cheaper than the default layout; the twin critics are one module whose grouped
+convolutions and batched matrix products compute both in the same kernel calls, exactly two
+independent Q networks with no shared weight, 9% cheaper than two separate modules.
 """
 
 from __future__ import annotations

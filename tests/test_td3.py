@@ -156,3 +156,20 @@ def test_decay_lr_multiplies_both_learning_rates():
     learner.decay_lr()
     assert learner.actor_optimizer.param_groups[0]["lr"] == pytest.approx(2e-6 * 0.996**2)
     assert learner.critic_optimizer.param_groups[0]["lr"] == pytest.approx(5e-4 * 0.996**2)
+
+
+def test_actor_warmup_holds_the_actor_while_targets_follow():
+    learner = make_learner(actor_warmup=2, tau=0.5)
+    batch = make_batch()
+    actor_before = [p.clone() for p in learner.actor.parameters()]
+    target_before = [p.clone() for p in learner.critic_target.parameters()]
+    assert learner.update(batch)["actor_updated"] == 0.0
+    assert learner.update(batch)["actor_updated"] == 0.0  # a delay step, but still warming up
+    for old, new in zip(actor_before, learner.actor.parameters(), strict=True):
+        assert torch.equal(old, new)
+    assert any(
+        not torch.equal(old, new)
+        for old, new in zip(target_before, learner.critic_target.parameters(), strict=True)
+    )
+    learner.update(batch)
+    assert learner.update(batch)["actor_updated"] == 1.0

@@ -1,0 +1,109 @@
+"""The paper's test protocol (Section V-A) for any checkpoint of the project.
+
+    python -m evaluation.evaluate --checkpoint=outputs/overtake/pta-bc --episodes=50 --seeds=3 \
+        --out=outputs/eval/overtake-pta-bc
+
+No human guidance; traffic density drawn per episode in [0.6, 0.8] of training; a blind spot in
+the camera; reset seeds from ``pipeline.protocol.evaluation_seeds``, disjoint from every training
+seed. Writes ``episodes.csv`` (one row per episode, with the smoothness the paper's histograms
+use) and ``metrics.json`` (per evaluation seed, and mean +- std across them).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import draccus
+import numpy as np
+
+from pipeline.policy_eval import evaluate_policy, metrics
+from pipeline.protocol import checkpoint_folder, evaluation_seeds
+from policies.checkpoint import load_policy
+
+
+@dataclass
+class EvaluateConfig:
+    checkpoint: str = "outputs/overtake/pta-bc"
+    """Run folder, checkpoint folder or Hub id of any policy of the project."""
+    scenario: str | None = None
+    """Scenario to test in (default: the checkpoint's); another one is an error."""
+    episodes: int = 50
+    """Test episodes per evaluation seed (the paper: 50)."""
+    seeds: int = 3
+    """Evaluation seeds; each gets its own disjoint block of reset seeds and densities."""
+    density_low: float = 0.6
+    """Lowest traffic density, as a fraction of training (paper: 60%)."""
+    density_high: float = 0.8
+    """Highest traffic density (paper: 80%)."""
+    blind_spot: bool = True
+    """Black out a region of the camera (paper V-A)."""
+    out: str = "outputs/eval/overtake-pta-bc"
+    """Folder for episodes.csv and metrics.json."""
+
+
+def evaluate(config: EvaluateConfig) -> dict:
+    if not 0.0 < config.density_low <= config.density_high <= 2.0:
+        raise ValueError("need 0 < density_low <= density_high <= 2")
+    folder = checkpoint_folder(config.checkpoint)
+    actor = load_policy(folder, scenario=config.scenario)
+    scenario = actor.config.scenario
+    rows, per_seed = [], []
+    for seed in range(config.seeds):
+        densities = np.random.default_rng(seed).uniform(
+            config.density_low, config.density_high, size=config.episodes
+        )
+        seed_rows = evaluate_policy(
+            actor,
+            scenario,
+            evaluation_seeds(seed, config.episodes),
+            densities=list(densities),
+            blind_spot=config.blind_spot,
+        )
+        rows += [{"evaluation_seed": seed, **row} for row in seed_rows]
+        per_seed.append({"evaluation_seed": seed, **metrics(seed_rows)})
+    keys = ("success_rate", "collision_rate", "distance_mean", "smoothness_mean", "return_mean")
+    across = {
+        key: {
+            "mean": float(np.mean([m[key] for m in per_seed])),
+            "std": float(np.std([m[key] for m in per_seed])),
+        }
+        for key in keys
+    }
+    result = {
+        "checkpoint": str(config.checkpoint),
+        "scenario": scenario,
+        "policy": actor.config.kind,
+        "guidance": "none",
+        "protocol": asdict(config),
+        "pooled": metrics(rows),
+        "across_seeds": across,
+        "per_seed": per_seed,
+    }
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "episodes.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def main() -> None:
+    config = draccus.parse(config_class=EvaluateConfig)
+    result = evaluate(config)
+    pooled = result["pooled"]
+    print(
+        f"{result['policy']} on {result['scenario']}, {pooled['episodes']} test episodes "
+        f"({config.seeds} seeds, density {config.density_low}-{config.density_high}, "
+        f"blind spot {config.blind_spot}): collision {pooled['collision_rate']:.0%}, success "
+        f"{pooled['success_rate']:.0%}, distance {pooled['distance_mean']:.1f} +- "
+        f"{pooled['distance_std']:.1f} m -> {Path(config.out) / 'metrics.json'}"
+    )
+
+
+if __name__ == "__main__":
+    main()
