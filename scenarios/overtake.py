@@ -57,7 +57,7 @@ class OvertakeEnv(DrivingScenario):
     TASK = "Overtake the slow vehicles: change from lane 1 to lane 2, then to lane 3."
     ACTION_NAME = "steering"
     LANES = 3
-    camera = CameraConfig(scaling=1.75, centering=(0.3, 0.5), blind_spot=(0.0, 0.0, 0.3, 0.4))
+    camera = CameraConfig(scaling=1.75, centering=(0.3, 0.5), blind_spot=(0.0, 0.0, 0.22, 0.4))
     traffic = OvertakeTraffic()
 
     @classmethod

@@ -94,6 +94,22 @@ def test_blind_spot_blacks_out_its_region(env_id):
     np.testing.assert_array_equal(plain[outside], blind[outside])
 
 
+@pytest.mark.parametrize("env_id", IDS)
+def test_the_blind_spot_never_hides_the_ego(env_id):
+    """The camera follows the ego, so its footprint sits at the centering point; the blind spot
+    (paper V-A: a gap in perception) must not cover the car the policy steers."""
+    env = gym.make(env_id)
+    env.reset(seed=5)
+    base = env.unwrapped
+    camera, ego = base.camera, base.vehicle
+    half = max(ego.LENGTH, ego.WIDTH) / 2 * camera.scaling
+    cx, cy = camera.centering[0] * camera.width, camera.centering[1] * camera.height
+    x0, y0, x1, y1 = camera.blind_spot
+    x0, x1, y0, y1 = x0 * camera.width, x1 * camera.width, y0 * camera.height, y1 * camera.height
+    overlaps = x0 < cx + half and cx - half < x1 and y0 < cy + half and cy - half < y1
+    assert not overlaps
+
+
 @pytest.mark.parametrize("name", ["overtake", "left_turn"])
 def test_lower_density_means_fewer_road_users(name):
     def count(density):
