@@ -225,6 +225,12 @@ def append_episodes(
     _backup_meta(root)
 
 
+def has_finalized_episodes(root: Path) -> bool:
+    """Whether lerobot has finalized at least one episode in ``root`` (its episode metadata is
+    written by ``finalize()``; ``info.json`` alone appears as soon as ``create()`` starts)."""
+    return any((Path(root) / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+
+
 def total_episodes(root: Path) -> int:
     info = Path(root) / "meta" / "info.json"
     return json.loads(info.read_text())["total_episodes"] if info.exists() else 0

@@ -37,6 +37,7 @@ from pipeline.dataset import (
     append_episodes,
     episode_columns,
     frames_from_columns,
+    has_finalized_episodes,
     open_dataset,
     total_episodes,
 )
@@ -70,12 +71,10 @@ class EpisodeWriter:
         self.journal = journal_dir(self.root)
         self._lock = self._acquire_lock()
         try:
-            if (
-                self.root.exists()
-                and not (self.root / "meta" / "info.json").exists()
-                and any(self.journal.glob("episode_*.npz"))
-            ):
-                shutil.rmtree(self.root)  # a first write killed in lerobot's create()
+            if self.root.exists() and not self.exists and any(self.journal.glob("episode_*.npz")):
+                # the first write was killed inside lerobot's create() or before its first
+                # finalize(): nothing but a partial skeleton is there; the journal has the data
+                shutil.rmtree(self.root)
             open_dataset(self.root, repo_id, fps, features, task)
             written = total_episodes(self.root)
             pending = _pending(self.journal, written)
@@ -117,8 +116,8 @@ class EpisodeWriter:
 
     @property
     def exists(self) -> bool:
-        """Whether the dataset has been created on disk."""
-        return (self.root / "meta" / "info.json").exists()
+        """Whether the dataset is on disk with at least one finalized episode."""
+        return has_finalized_episodes(self.root)
 
     def write(self, frames: list[Frame], summary: dict | None = None) -> int:
         """Journal one finished episode for writing; returns its episode index.

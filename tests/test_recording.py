@@ -22,6 +22,14 @@ from pipeline.rollout import run_episode
 from pipeline.writer import EpisodeWriter, journal_dir, wait_for_writer
 
 
+def episodes_on_disk(info: Path) -> int:
+    """total_episodes of an info.json that lerobot may be rewriting right now (not atomic)."""
+    try:
+        return json.loads(info.read_text())["total_episodes"]
+    except (FileNotFoundError, json.JSONDecodeError, KeyError):
+        return 0
+
+
 def load(root: Path, **kwargs) -> LeRobotDataset:
     return LeRobotDataset(f"local/{root.name}", root=root, **kwargs)
 
@@ -101,7 +109,7 @@ def test_killed_mid_episode_keeps_every_finished_episode(tmp_path, signum):
     info = root / "meta" / "info.json"
     deadline = time.time() + 120
     while time.time() < deadline:
-        if info.exists() and json.loads(info.read_text())["total_episodes"] >= 2:
+        if episodes_on_disk(info) >= 2:
             break
         time.sleep(0.05)
     time.sleep(0.3)  # into the next episode
@@ -202,3 +210,25 @@ def test_a_journal_entry_already_in_the_dataset_is_not_written_twice(tmp_path):
         np.array(dataset.hf_dataset["action"]).reshape(-1)[len(episodes[0]) :],
         np.concatenate([f.action for f in episodes[1]]),
     )
+
+
+def test_a_first_write_killed_before_finalize_is_replayed_from_the_journal(tmp_path):
+    env = gym.make(scenarios.ENV_IDS["overtake"])
+    frames = run_episode(env, SurrogateHuman("overtake"), 0, seed=30)[0]
+    root = tmp_path / "first-killed"
+    features = features_for("steering")
+    # what a kill inside the very first append leaves: lerobot's create() has written
+    # meta/info.json, no episode was finalized; the episode itself waits in the journal
+    partial = LeRobotDataset.create("local/first-killed", 5, features, root=root, use_videos=False)
+    partial.add_frame(frames[0].as_lerobot(env.unwrapped.TASK))
+    del partial
+    assert (root / "meta" / "info.json").exists()
+    journal = journal_dir(root)
+    journal.mkdir()
+    with (journal / "episode_000000.npz").open("wb") as f:
+        np.savez(f, **episode_columns(frames), summary=np.array(json.dumps({"index": 0})))
+    args = (root, "local/first-killed", 5, features, env.unwrapped.TASK)
+    with EpisodeWriter(*args) as writer:
+        assert writer.next_episode == 1
+    dataset = load(root)
+    assert dataset.meta.total_episodes == 1 and len(dataset) == len(frames)
