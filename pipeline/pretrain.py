@@ -163,6 +163,7 @@ def pretrain(config: PretrainConfig) -> dict:
     result = {
         "scenario": scenario,
         "policy": config.policy,
+        "seed": config.seed,
         "dataset": str(root),
         "train_frames": len(train),
         "validation_frames": len(val),

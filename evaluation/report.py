@@ -1,0 +1,435 @@
+"""``make report``: the paper's Table II and figures (Section V) from the runs under a folder.
+
+    python -m evaluation.report --runs=outputs/study-quick --out=reports/study-quick
+
+It finds, anywhere under ``--runs``:
+- fine-tuning runs (a folder with ``run.json`` and ``episodes.csv``, written by ``make finetune``);
+- behaviour-cloning runs (a folder with ``pretrained_model/`` and ``train_log.csv``, written by
+  ``make pretrain``): BC for a CNN actor, TEBC for a PTA actor;
+- test results of either (a ``metrics.json`` written by ``make evaluate``; its ``checkpoint``
+  names the run it tested).
+
+and writes ``report.md`` with the PNG figures beside it. Table II pools each method's test
+episodes per (training run, evaluation seed) unit and gives mean and a 95% t-interval across
+units. Nothing here runs a policy: what is not on disk is reported missing, never estimated.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+METHOD_ORDER = ("td3", "rlfd", "hug-rl", "bc", "tebc", "pa-rlhg", "pta-rl", "pta-rlhg")
+"""Table II's row order."""
+METHOD_NAMES = {
+    "td3": "Vanilla-RL (TD3)",
+    "rlfd": "RLfD",
+    "hug-rl": "Hug-RL",
+    "bc": "BC",
+    "tebc": "TEBC",
+    "pa-rlhg": "PA-RLHG",
+    "pta-rl": "PTA-RL",
+    "pta-rlhg": "PTA-RLHG",
+}
+SCENARIOS = ("overtake", "left_turn")
+PAPER_TABLE_II = {
+    # method: {scenario: (collision %, success %, distance mean m, distance std m)}; CARLA.
+    "td3": {"overtake": (38.7, 41.3, 78.8, 12.56), "left_turn": (58.7, 41.3, 16.5, 2.32)},
+    "rlfd": {"overtake": (10.7, 78.7, 89.2, 6.02), "left_turn": (40.7, 59.3, 17.6, 2.49)},
+    "hug-rl": {"overtake": (9.3, 85.3, 92.8, 2.98), "left_turn": (28.7, 79.3, 19.1, 1.05)},
+    "bc": {"overtake": (6.0, 94.0, 97.6, 0.04), "left_turn": (0.0, 20.7, 7.0, 1.81)},
+    "tebc": {"overtake": (2.7, 96.7, 98.4, 1.96), "left_turn": (0.0, 38.0, 11.7, 1.84)},
+    "pa-rlhg": {"overtake": (2.0, 97.3, 99.3, 0.32), "left_turn": (25.3, 74.7, 20.3, 0.60)},
+    "pta-rl": {"overtake": (1.3, 98.0, 99.1, 0.90), "left_turn": (18.0, 82.0, 21.3, 0.93)},
+    "pta-rlhg": {"overtake": (0.0, 100.0, 99.8, 0.02), "left_turn": (4.0, 94.0, 22.8, 0.12)},
+}
+"""The paper's Table II, printed beside ours for comparison (numbers copied from the paper)."""
+
+
+@dataclass
+class ReportConfig:
+    runs: str = "outputs"
+    """Folder searched (recursively) for fine-tuning runs, BC runs and test results."""
+    out: str = "reports/latest"
+    """Folder for report.md and the figures."""
+    final_episodes: int | None = None
+    """Episodes at the end of each fine-tuning run for the box and bar plots (default: the
+    run's unguided tail, as recorded in its run.json)."""
+    smooth: int = 10
+    """Moving-average window (episodes) of the training curves."""
+    title: str = "PTA-RLHG study"
+    """Report heading."""
+    profile: str | None = None
+    """Study profile named in the report (default: read from ``study.json`` under ``runs``)."""
+
+
+@dataclass
+class Run:
+    folder: Path
+    scenario: str
+    method: str
+    seed: int
+    guide: str = "none"
+    surrogate: bool = False
+    episodes: list[dict] = field(default_factory=list)
+    final_window: int = 0
+    tests: list[dict] = field(default_factory=list)
+    """metrics.json contents of every evaluation of this run."""
+
+
+def discover(root: Path) -> list[Run]:
+    runs: dict[Path, Run] = {}
+    for path in sorted(root.rglob("run.json")):
+        info = json.loads(path.read_text())
+        if "method" not in info or not (path.parent / "episodes.csv").exists():
+            continue
+        with (path.parent / "episodes.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        runs[path.parent.resolve()] = Run(
+            path.parent,
+            info["scenario"],
+            info["method"],
+            int(info["seed"]),
+            info.get("guide", "none"),
+            bool(info.get("surrogate", False)),
+            rows,
+            int(info.get("final_window", 0)),
+        )
+    for path in sorted(root.rglob("train_log.csv")):
+        folder = path.parent
+        config_path = folder / "pretrained_model" / "config.json"
+        if not config_path.exists() or (folder / "run.json").exists():
+            continue
+        policy = json.loads(config_path.read_text())
+        summary = folder / "eval.json"
+        seed = json.loads(summary.read_text()).get("seed", 0) if summary.exists() else 0
+        runs[folder.resolve()] = Run(
+            folder, policy["scenario"], "tebc" if policy["kind"] == "pta" else "bc", int(seed)
+        )
+    for path in sorted(root.rglob("metrics.json")):
+        result = json.loads(path.read_text())
+        if "protocol" not in result or "checkpoint" not in result:
+            continue
+        tested = Path(result["checkpoint"])
+        if tested.name == "pretrained_model":
+            tested = tested.parent
+        run = runs.get(tested.resolve())
+        if run is not None:
+            run.tests.append({**result, "folder": str(path.parent)})
+    return list(runs.values())
+
+
+def t_interval(values: list[float]) -> tuple[float, float]:
+    """Mean and half-width of the 95% t-interval (0 with one value)."""
+    mean = float(np.mean(values))
+    if len(values) < 2:
+        return mean, 0.0
+    quantiles = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776, 6: 2.571, 7: 2.447, 8: 2.365}
+    t = quantiles.get(len(values), 1.96 + 2.5 / (len(values) - 1))
+    return mean, float(t * np.std(values, ddof=1) / math.sqrt(len(values)))
+
+
+def table_ii(runs: list[Run]) -> dict:
+    """method -> scenario -> pooled test metrics with 95% intervals across seed units."""
+    units: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for run in runs:
+        for test in run.tests:
+            units[(run.method, run.scenario)] += test["per_seed"]
+    table: dict = defaultdict(dict)
+    for (method, scenario), per_seed in units.items():
+        cell = {"units": len(per_seed), "episodes": int(sum(u["episodes"] for u in per_seed))}
+        for key, scale in (("collision_rate", 100), ("success_rate", 100), ("distance_mean", 1)):
+            mean, half = t_interval([u[key] * scale for u in per_seed])
+            cell[key] = {"mean": mean, "ci95": half}
+        # the paper's +- on distance is the spread of episodes, pooled over the units
+        spread = [u["distance_std"] ** 2 + u["distance_mean"] ** 2 for u in per_seed]
+        weights = [u["episodes"] for u in per_seed]
+        mean_sq = float(np.average(spread, weights=weights))
+        pooled_mean = float(np.average([u["distance_mean"] for u in per_seed], weights=weights))
+        cell["distance_std"] = math.sqrt(max(mean_sq - pooled_mean**2, 0.0))
+        table[method][scenario] = cell
+    return dict(table)
+
+
+def _ordered(methods) -> list[str]:
+    known = [m for m in METHOD_ORDER if m in methods]
+    return known + sorted(set(methods) - set(known))
+
+
+def _table_markdown(table: dict) -> str:
+    scenarios = [s for s in SCENARIOS if any(s in row for row in table.values())]
+    head = "| Method | " + " | ".join(
+        f"{s} Coll. (%) | {s} Succ. (%) | {s} Dis. (m)" for s in scenarios
+    )
+    lines = [head + " |", "|---" * (1 + 3 * len(scenarios)) + "|"]
+    for method in _ordered(table):
+        cells = []
+        for scenario in scenarios:
+            cell = table[method].get(scenario)
+            if cell is None:
+                cells += ["not run"] * 3
+                continue
+            c, s, d = cell["collision_rate"], cell["success_rate"], cell["distance_mean"]
+            cells += [
+                f"{c['mean']:.1f} ± {c['ci95']:.1f}",
+                f"{s['mean']:.1f} ± {s['ci95']:.1f}",
+                f"{d['mean']:.1f} ± {cell['distance_std']:.1f}",
+            ]
+        lines.append(f"| {METHOD_NAMES.get(method, method)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _paper_markdown(methods: list[str]) -> str:
+    lines = [
+        "| Method | overtake Coll. | overtake Succ. | overtake Dis. | left_turn Coll. | "
+        "left_turn Succ. | left_turn Dis. |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for method in _ordered(set(methods) | set(PAPER_TABLE_II)):
+        if method not in PAPER_TABLE_II:
+            continue
+        cells = []
+        for scenario in SCENARIOS:
+            c, s, d, sd = PAPER_TABLE_II[method][scenario]
+            cells += [f"{c:.1f}", f"{s:.1f}", f"{d:.1f} ± {sd:.2f}"]
+        lines.append(f"| {METHOD_NAMES[method]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _moving_average(values: np.ndarray, window: int) -> np.ndarray:
+    if window <= 1 or len(values) < window:
+        return values
+    kernel = np.ones(window) / window
+    head = np.cumsum(values[: window - 1]) / np.arange(1, window)
+    return np.concatenate([head, np.convolve(values, kernel, mode="valid")])
+
+
+def _series(runs: list[Run], key: str, smooth: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std over seeds of a smoothed per-episode column, cut to the shortest run."""
+    length = min(len(r.episodes) for r in runs)
+    curves = np.array(
+        [
+            _moving_average(np.array([float(e[key]) for e in r.episodes[:length]]), smooth)
+            for r in runs
+        ]
+    )
+    return curves.mean(axis=0), curves.std(axis=0)
+
+
+def _final(run: Run, key: str, window: int | None) -> list[float]:
+    n = window or run.final_window or len(run.episodes)
+    return [float(e[key]) for e in run.episodes[-n:]]
+
+
+def figures(runs: list[Run], out: Path, config: ReportConfig) -> dict[str, list[str]]:
+    """PNG figures per scenario; returns scenario -> file names."""
+    made: dict[str, list[str]] = defaultdict(list)
+    trained = [r for r in runs if r.episodes]
+    for scenario in SCENARIOS:
+        here = [r for r in trained if r.scenario == scenario]
+        by_method: dict[str, list[Run]] = defaultdict(list)
+        for run in here:
+            by_method[run.method].append(run)
+        methods = _ordered(by_method)
+        if methods:
+            for key, label in (("return", "episode reward"), ("distance", "distance (m)")):
+                fig, ax = plt.subplots(figsize=(6, 3.6))
+                for method in methods:
+                    mean, std = _series(by_method[method], key, config.smooth)
+                    x = np.arange(len(mean))
+                    ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
+                    ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+                ax.set(xlabel="episode", ylabel=label, title=f"{scenario}: training {label}")
+                ax.legend(fontsize=7)
+                name = f"{scenario}-training-{key}.png"
+                _save(fig, out / name)
+                made[scenario].append(name)
+
+            fig, (box, bars) = plt.subplots(1, 2, figsize=(9, 3.6))
+
+            def pooled(method: str, key: str, by_method=by_method) -> list[float]:
+                return sum((_final(r, key, config.final_episodes) for r in by_method[method]), [])
+
+            rewards = [pooled(m, "return") for m in methods]
+            box.boxplot(rewards)
+            box.set_xticks(range(1, len(methods) + 1), [METHOD_NAMES.get(m, m) for m in methods])
+            box.set(ylabel="episode reward", title="final episodes: reward")
+            distances = [np.mean(pooled(m, "distance")) for m in methods]
+            spread = [np.std(pooled(m, "distance")) for m in methods]
+            bars.bar(range(len(methods)), distances, yerr=spread, capsize=3)
+            bars.set_xticks(range(len(methods)), [METHOD_NAMES.get(m, m) for m in methods])
+            bars.set(ylabel="distance (m)", title="final episodes: distance")
+            for ax in (box, bars):
+                ax.tick_params(axis="x", labelrotation=45, labelsize=7)
+            name = f"{scenario}-final-episodes.png"
+            _save(fig, out / name)
+            made[scenario].append(name)
+
+            guided = [m for m in methods if any(r.guide != "none" for r in by_method[m])]
+            if guided:
+                fig, ax = plt.subplots(figsize=(6, 3.6))
+                for method in guided:
+                    mean, std = _series(by_method[method], "interventions", config.smooth)
+                    x = np.arange(len(mean))
+                    ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
+                    ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+                ax.set(
+                    xlabel="episode",
+                    ylabel="interventions per episode",
+                    title=f"{scenario}: intervention frequency (guided episodes)",
+                )
+                ax.legend(fontsize=7)
+                name = f"{scenario}-interventions.png"
+                _save(fig, out / name)
+                made[scenario].append(name)
+
+        tested = [r for r in runs if r.scenario == scenario and r.tests]
+        if tested:
+            fig, ax = plt.subplots(figsize=(6, 3.6))
+            tested_methods: dict[str, list[float]] = defaultdict(list)
+            for run in tested:
+                for test in run.tests:
+                    tested_methods[run.method] += _smoothness(Path(test["folder"]))
+            for method in _ordered(tested_methods):
+                ax.hist(
+                    tested_methods[method],
+                    bins=20,
+                    histtype="step",
+                    density=True,
+                    label=METHOD_NAMES.get(method, method),
+                )
+            axis = "lateral" if scenario == "overtake" else "longitudinal"
+            ax.set(
+                xlabel=f"mean |{axis} acceleration| per test episode (m/s²)",
+                ylabel="frequency density",
+                title=f"{scenario}: driving smoothness (test)",
+            )
+            ax.legend(fontsize=7)
+            name = f"{scenario}-smoothness.png"
+            _save(fig, out / name)
+            made[scenario].append(name)
+    return dict(made)
+
+
+def _smoothness(folder: Path) -> list[float]:
+    path = folder / "episodes.csv"
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return [float(r["smoothness"]) for r in csv.DictReader(f)]
+
+
+def _save(fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _profile(root: Path, given: str | None) -> str:
+    if given:
+        return given
+    study = root / "study.json"
+    if study.exists():
+        return json.loads(study.read_text()).get("profile", "unknown")
+    return "none (runs made outside make reproduce)"
+
+
+def report(config: ReportConfig) -> Path:
+    root = Path(config.runs)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--runs={root} is not a folder")
+    runs = discover(root)
+    if not runs:
+        raise FileNotFoundError(
+            f"no fine-tuning run (run.json), BC run (train_log.csv) or test result under {root}"
+        )
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = table_ii(runs)
+    made = figures(runs, out, config)
+    (out / "table_ii.json").write_text(json.dumps(table, indent=2) + "\n")
+    lines = [
+        f"# {config.title}",
+        "",
+        f"Made by `make report RUNS={root}` on {time.strftime('%Y-%m-%d')}; study profile: "
+        f"**{_profile(root, config.profile)}**. Simulator: highway-env (the paper used CARLA).",
+        "",
+        "## Table II: test results",
+        "",
+        "Test protocol (`make evaluate`): no guidance, traffic density 60-80% of training, "
+        "blind spot, seeds disjoint from training. Coll. and Succ.: mean ± 95% t-interval "
+        "across (training run, evaluation seed) units; Dis.: mean ± std over test episodes.",
+        "",
+        _table_markdown(table) if table else "No test results found (run `make evaluate`).",
+        "",
+    ]
+    if table:
+        lines += [
+            "| Method | scenario | units | test episodes |",
+            "|---|---|---|---|",
+            *[
+                f"| {METHOD_NAMES.get(m, m)} | {s} | {cell['units']} | {cell['episodes']} |"
+                for m in _ordered(table)
+                for s, cell in table[m].items()
+            ],
+            "",
+        ]
+    lines += [
+        "The paper's Table II (CARLA, 500 episodes per run, a person as guide), for comparison:",
+        "",
+        _paper_markdown(list(table)),
+        "",
+        "## Runs and their guides",
+        "",
+        "| Method | scenario | seed | episodes | guide | final episodes: return | success |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    rank = {m: k for k, m in enumerate(METHOD_ORDER)}
+    for run in sorted(runs, key=lambda r: (r.scenario, rank.get(r.method, 99), r.method, r.seed)):
+        if run.episodes:
+            guide = (
+                "surrogate human (a scripted stand-in, not a person)"
+                if run.surrogate
+                else ("a person" if run.guide in ("keyboard", "gamepad") else run.guide)
+            )
+            final = _final(run, "return", config.final_episodes)
+            success = np.mean([e["success"] == "True" for e in run.episodes[-len(final) :]])
+            lines.append(
+                f"| {METHOD_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
+                f"{len(run.episodes)} | {guide} | {np.mean(final):.2f} (last {len(final)}) | "
+                f"{success:.0%} |"
+            )
+        else:
+            lines.append(
+                f"| {METHOD_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
+                "behaviour cloning | demonstrations | - | - |"
+            )
+    for scenario, names in made.items():
+        lines += ["", f"## Figures: {scenario}", ""]
+        lines += [f"![{name}]({name})" for name in names]
+    lines.append("")
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def main() -> None:
+    config = draccus.parse(config_class=ReportConfig)
+    path = report(config)
+    print(f"report: {path}")
+
+
+if __name__ == "__main__":
+    main()

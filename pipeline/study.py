@@ -1,0 +1,345 @@
+"""``make reproduce``: the whole study as a sweep of trials on Ray, resumable.
+
+    python -m pipeline.study --profile=quick        # local Ray, one trial per CPU
+    RAY_ADDRESS=ray://head:10001 python -m pipeline.study --profile=paper   # a cluster
+
+Trials, per scenario: record the demonstrations (the surrogate human, a scripted stand-in) ->
+behaviour cloning of BC (CNN) and TEBC (PTA) -> fine-tuning of each RL method x seed (each run
+appends its episodes to its own dataset; RLfD preloads the demonstrations) -> the test protocol
+on every policy -> the report. Each trial is one stage's own command (``python -m pipeline...``)
+run in a subprocess by a Ray task that holds one CPU; the stage writes ``trial.json`` into its
+folder when it has finished, and a rerun skips every trial that has one. An interrupted
+fine-tuning run continues from its last checkpoint (``--resume=true``); an interrupted recording
+or behaviour cloning starts again from nothing (they take seconds to minutes).
+
+On a cluster every node needs the project installed at the same path and ``--root`` and
+``--datasets`` on a filesystem they share.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import draccus
+
+from pipeline.finetune import METHODS
+
+PRETRAINED_BY = {"pta-rlhg": "tebc", "pta-rl": "tebc", "pa-rlhg": "bc"}
+"""Which behaviour-cloned actor a pretrained method starts from."""
+BC_POLICIES = {"bc": "cnn", "tebc": "pta"}
+
+
+@dataclass(frozen=True)
+class Profile:
+    demos: int
+    """Demonstration episodes recorded per scenario."""
+    bc_steps: int
+    """Behaviour-cloning gradient steps (batch 128)."""
+    episodes: int
+    """Fine-tuning episodes per run (the last 20%, or 100 of 500, unguided)."""
+    seeds: tuple[int, ...]
+    """Training seeds of every RL method."""
+    test_episodes: int
+    """Test episodes per evaluation seed."""
+    test_seeds: int
+    """Evaluation seeds per policy."""
+    scenarios: tuple[str, ...] = ("overtake", "left_turn")
+    methods: tuple[str, ...] = tuple(METHODS)
+    baselines: tuple[str, ...] = ("bc", "tebc")
+    """Behaviour-cloning policies tested beside the RL methods."""
+
+
+PROFILES = {
+    "paper": Profile(demos=20, bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
+                     test_seeds=3),
+    "quick": Profile(demos=20, bc_steps=2000, episodes=40, seeds=(0, 1, 2), test_episodes=20,
+                     test_seeds=1),
+    "demo": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0,), test_episodes=50,
+                    test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
+                    baselines=("tebc",)),
+}  # fmt: skip
+"""``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
+end-to-end pipeline on Overtake (``make demo``)."""
+
+
+@dataclass
+class StudyConfig:
+    profile: str = "quick"
+    """paper, quick or demo (see PROFILES)."""
+    root: str | None = None
+    """Folder of the study's runs (default: outputs/study-<profile>)."""
+    datasets: str | None = None
+    """Folder of its datasets (default: datasets/study-<profile>)."""
+    scenarios: list[str] | None = None
+    """Only these scenarios (default: the profile's)."""
+    methods: list[str] | None = None
+    """Only these RL methods (default: the profile's); pretrained ones bring their BC stage."""
+    baselines: list[str] | None = None
+    """Only these behaviour-cloning baselines, of bc and tebc (default: the profile's)."""
+    seeds: list[int] | None = None
+    """Only these training seeds (default: the profile's)."""
+    episodes: int | None = None
+    """Fine-tuning episodes per run (default: the profile's)."""
+    demos: int | None = None
+    """Demonstration episodes (default: the profile's)."""
+    bc_steps: int | None = None
+    """Behaviour-cloning steps (default: the profile's)."""
+    test_episodes: int | None = None
+    """Test episodes per evaluation seed (default: the profile's)."""
+    test_seeds: int | None = None
+    """Evaluation seeds (default: the profile's)."""
+    cpus: int | None = None
+    """CPUs of the local Ray (default: all); ignored when RAY_ADDRESS names a cluster."""
+    report: bool = True
+    """Write the report when every trial has finished."""
+
+
+@dataclass
+class Trial:
+    name: str
+    """Unique id, also the subfolder of the trial's log."""
+    folder: Path
+    """Where the stage writes; ``trial.json`` there marks it finished."""
+    command: list[str]
+    needs: list[str] = field(default_factory=list)
+    resumable: bool = False
+    """Fine-tuning: continue from the checkpoint instead of starting again."""
+
+    @property
+    def done(self) -> bool:
+        return (self.folder / "trial.json").exists()
+
+
+def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
+    if config.profile not in PROFILES:
+        raise ValueError(f"unknown profile {config.profile!r}; choose one of {list(PROFILES)}")
+    profile = PROFILES[config.profile]
+    overrides = {
+        "scenarios": config.scenarios,
+        "methods": config.methods,
+        "baselines": config.baselines,
+        "seeds": config.seeds,
+        "episodes": config.episodes,
+        "demos": config.demos,
+        "bc_steps": config.bc_steps,
+        "test_episodes": config.test_episodes,
+        "test_seeds": config.test_seeds,
+    }
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
+    unknown = set(profile.methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
+    unknown = set(profile.baselines) - set(BC_POLICIES)
+    if unknown:
+        raise ValueError(f"unknown baselines {sorted(unknown)}; choose from {list(BC_POLICIES)}")
+    root = Path(config.root or f"outputs/study-{config.profile}").resolve()
+    datasets = Path(config.datasets or f"datasets/study-{config.profile}").resolve()
+    return profile, root, datasets
+
+
+def plan(profile: Profile, root: Path, datasets: Path) -> list[Trial]:
+    """Every trial of the study, each after the trials it needs."""
+    python = [sys.executable, "-m"]
+    trials: list[Trial] = []
+    for scenario in profile.scenarios:
+        demos = datasets / f"{scenario}-demos"
+        record = Trial(
+            f"{scenario}/record",
+            root / scenario / "demos",
+            python
+            + [
+                "pipeline.record",
+                f"--scenario={scenario}",
+                "--guide=surrogate",
+                f"--episodes={profile.demos}",
+                f"--dataset={demos}",
+                "--seed=0",
+            ],
+        )
+        trials.append(record)
+        bc_needed = set(profile.baselines) | {
+            PRETRAINED_BY[m] for m in profile.methods if m in PRETRAINED_BY
+        }
+        for name in sorted(bc_needed):
+            folder = root / scenario / name
+            trials.append(
+                Trial(
+                    f"{scenario}/{name}",
+                    folder,
+                    python
+                    + [
+                        "pipeline.pretrain",
+                        f"--dataset={demos}",
+                        f"--policy={BC_POLICIES[name]}",
+                        f"--out={folder}",
+                        f"--steps={profile.bc_steps}",
+                        "--eval_episodes=0",
+                        "--seed=0",
+                        "--threads=1",
+                    ],
+                    needs=[record.name],
+                )
+            )
+        tested = [(f"{scenario}/{name}", root / scenario / name) for name in profile.baselines]
+        for method in profile.methods:
+            for seed in profile.seeds:
+                folder = root / scenario / f"{method}-s{seed}"
+                command = python + [
+                    "pipeline.finetune",
+                    f"--scenario={scenario}",
+                    f"--method={method}",
+                    f"--dataset={datasets / f'{scenario}-{method}-s{seed}'}",
+                    f"--demonstrations={demos}",
+                    f"--episodes={profile.episodes}",
+                    f"--seed={seed}",
+                    f"--out={folder}",
+                    "--threads=1",
+                ]
+                needs = [record.name]
+                if method in PRETRAINED_BY:
+                    command.append(f"--init={root / scenario / PRETRAINED_BY[method]}")
+                    needs.append(f"{scenario}/{PRETRAINED_BY[method]}")
+                name = f"{scenario}/{method}-s{seed}"
+                trials.append(Trial(name, folder, command, needs, resumable=True))
+                tested.append((name, folder))
+        for name, folder in tested:
+            trials.append(
+                Trial(
+                    f"{name}/test",
+                    folder / "test",
+                    python
+                    + [
+                        "evaluation.evaluate",
+                        f"--checkpoint={folder}",
+                        f"--episodes={profile.test_episodes}",
+                        f"--seeds={profile.test_seeds}",
+                        f"--out={folder / 'test'}",
+                    ],
+                    needs=[name],
+                )
+            )
+    return trials
+
+
+def run_trial(trial: Trial, log_root: Path) -> dict:
+    """Run one stage to completion in a subprocess; raise if it fails."""
+    if trial.done:
+        return json.loads((trial.folder / "trial.json").read_text())
+    command = list(trial.command)
+    if trial.resumable and (trial.folder / "pretrained_model").exists():
+        command.append("--resume=true")
+    elif trial.name.endswith("/record"):
+        dataset = Path(next(a for a in command if a.startswith("--dataset=")).split("=", 1)[1])
+        shutil.rmtree(dataset, ignore_errors=True)
+        shutil.rmtree(dataset.parent / f".{dataset.name}.journal", ignore_errors=True)
+    else:
+        shutil.rmtree(trial.folder, ignore_errors=True)
+    log = log_root / f"{trial.name}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.setdefault("XDG_RUNTIME_DIR", "/tmp")
+    start = time.time()
+    with log.open("a") as f:
+        f.write(f"$ {' '.join(command)}\n")
+        f.flush()
+        code = subprocess.call(command, stdout=f, stderr=subprocess.STDOUT, env=env)
+    if code != 0:
+        raise RuntimeError(f"trial {trial.name} failed with exit code {code}; see {log}")
+    result = {"trial": trial.name, "command": command, "seconds": time.time() - start}
+    trial.folder.mkdir(parents=True, exist_ok=True)
+    staging = trial.folder / "trial.json.tmp"
+    staging.write_text(json.dumps(result, indent=2) + "\n")
+    staging.rename(trial.folder / "trial.json")
+    return result
+
+
+def study(config: StudyConfig) -> dict:
+    import ray
+
+    profile, root, datasets = resolve(config)
+    trials = plan(profile, root, datasets)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "study.json").write_text(
+        json.dumps({"profile": config.profile, "settings": asdict(profile)}, indent=2) + "\n"
+    )
+    address = os.environ.get("RAY_ADDRESS")
+    ray.init(
+        address=address or None,
+        num_cpus=None if address else (config.cpus or os.cpu_count()),
+        include_dashboard=False,
+        log_to_driver=False,
+        ignore_reinit_error=True,
+    )
+    remote = ray.remote(num_cpus=1, max_retries=0)(_remote_trial)
+    refs: dict[str, object] = {}
+    skipped = [t.name for t in trials if t.done]
+    for trial in trials:
+        if trial.done:
+            continue
+        needs = [refs[n] for n in trial.needs if n in refs]
+        refs[trial.name] = remote.remote(trial, root / "logs", *needs)
+    pending = list(refs.values())
+    names = {id(ref): name for name, ref in refs.items()}
+    finished, failed = [], []
+    print(
+        f"study {config.profile}: {len(trials)} trials, {len(skipped)} finished before, "
+        f"{len(pending)} to run on Ray ({ray.cluster_resources().get('CPU', 0):.0f} CPUs)",
+        flush=True,
+    )
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        name = names[id(ready[0])]
+        try:
+            ray.get(ready[0])
+            finished.append(name)
+            print(f"[{len(finished) + len(failed)}/{len(refs)}] done {name}", flush=True)
+        except Exception as error:  # noqa: BLE001 -- report every failed trial, then stop
+            failed.append(name)
+            print(f"[{len(finished) + len(failed)}/{len(refs)}] FAILED {name}: {error}", flush=True)
+    ray.shutdown()
+    summary = {"root": str(root), "skipped": skipped, "ran": finished, "failed": failed}
+    if failed:
+        raise RuntimeError(
+            f"{len(failed)} trial(s) failed: {failed}; logs in {root / 'logs'}; rerun to retry "
+            "them (finished trials are kept)"
+        )
+    if config.report:
+        from evaluation.report import ReportConfig, report
+
+        summary["report"] = str(
+            report(
+                ReportConfig(
+                    runs=str(root),
+                    out=str(Path("reports") / f"study-{config.profile}"),
+                    title=f"PTA-RLHG study, profile {config.profile}",
+                    profile=config.profile,
+                )
+            )
+        )
+    return summary
+
+
+def _remote_trial(trial: Trial, log_root: Path, *needs) -> dict:
+    return run_trial(trial, log_root)
+
+
+def main() -> None:
+    config = draccus.parse(config_class=StudyConfig)
+    summary = study(config)
+    print(
+        f"study {config.profile}: ran {len(summary['ran'])}, skipped {len(summary['skipped'])} "
+        f"already finished; runs in {summary['root']}"
+        + (f"; report {summary['report']}" if "report" in summary else "")
+    )
+
+
+if __name__ == "__main__":
+    main()

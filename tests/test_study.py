@@ -1,0 +1,89 @@
+"""The study sweep on a local Ray (tiny real trials), its resumption, and the report it feeds."""
+
+import json
+import re
+
+import pytest
+
+from evaluation.report import ReportConfig, report
+from pipeline.study import PROFILES, StudyConfig, plan, resolve, study
+
+TINY = dict(
+    profile="quick",
+    scenarios=["overtake"],
+    methods=["pta-rlhg"],
+    baselines=["tebc"],
+    seeds=[0],
+    episodes=3,
+    demos=2,
+    bc_steps=20,
+    test_episodes=2,
+    test_seeds=1,
+    cpus=2,
+    report=False,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    base = tmp_path_factory.mktemp("study")
+    config = StudyConfig(root=str(base / "runs"), datasets=str(base / "data"), **TINY)
+    first = study(config)
+    return config, first
+
+
+def test_the_sweep_runs_its_trials_on_ray_and_skips_them_when_rerun(tiny_study):
+    config, first = tiny_study
+    names = {"overtake/record", "overtake/tebc", "overtake/pta-rlhg-s0"}
+    names |= {"overtake/tebc/test", "overtake/pta-rlhg-s0/test"}
+    assert set(first["ran"]) == names and not first["failed"]
+    trials = plan(*resolve(config))
+    marks = {t.name: (t.folder / "trial.json").stat().st_mtime_ns for t in trials}
+    second = study(config)
+    assert second["ran"] == [] and set(second["skipped"]) == names
+    assert {t.name: (t.folder / "trial.json").stat().st_mtime_ns for t in trials} == marks
+    # an interrupted trial (no trial.json) runs again; the ones before it do not
+    test = next(t for t in trials if t.name == "overtake/pta-rlhg-s0/test")
+    (test.folder / "trial.json").unlink()
+    third = study(config)
+    assert third["ran"] == [test.name]
+    run = json.loads((trials[2].folder / "run.json").read_text())
+    assert run["episodes"] == 3 and run["surrogate"]
+
+
+def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study, tmp_path):
+    config, _ = tiny_study
+    path = report(ReportConfig(runs=config.root, out=str(tmp_path / "report")))
+    text = path.read_text()
+    metrics = json.loads(
+        (next(t for t in plan(*resolve(config)) if t.name == "overtake/tebc/test").folder
+         / "metrics.json").read_text()
+    )  # fmt: skip
+    row = next(line for line in text.splitlines() if line.startswith("| TEBC |"))
+    collision = float(re.findall(r"\| ([\d.]+) ±", row)[0])
+    assert collision == pytest.approx(100 * metrics["pooled"]["collision_rate"], abs=0.05)
+    assert "| PTA-RLHG | overtake | 0 | 3 | surrogate human (a scripted stand-in" in text
+    assert "profile: **quick**" in text
+    for name in ("training-return", "training-distance", "final-episodes", "interventions"):
+        figure = tmp_path / "report" / f"overtake-{name}.png"
+        assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"({figure.name})" in text
+    assert (tmp_path / "report" / "overtake-smoothness.png").exists()
+
+
+def test_profiles_and_overrides_are_checked():
+    assert PROFILES["paper"].episodes == 500 and PROFILES["paper"].seeds == (0, 1, 2)
+    with pytest.raises(ValueError, match="unknown profile"):
+        resolve(StudyConfig(profile="huge"))
+    with pytest.raises(ValueError, match="unknown methods"):
+        resolve(StudyConfig(methods=["sac"]))
+    profile, root, datasets = resolve(StudyConfig(profile="paper"))
+    trials = plan(profile, root, datasets)
+    assert len([t for t in trials if t.resumable]) == 6 * 3 * 2
+    for trial in trials:
+        assert all(need in {t.name for t in trials} for need in trial.needs)
+
+
+def test_report_without_runs_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no fine-tuning run"):
+        report(ReportConfig(runs=str(tmp_path), out=str(tmp_path / "out")))
