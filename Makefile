@@ -11,7 +11,7 @@ SCENARIO ?= overtake
 DRIVER ?= expert
 
 .PHONY: install demo test lint bench drive scenario-table record mcap-summary push pull clean \
-	pretrain finetune evaluate
+	pretrain finetune evaluate reproduce report expert-demo
 
 install: $(STAMP)
 
@@ -21,8 +21,25 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -e ".[dev]"
 	touch $(STAMP)
 
-## The main job on the embedded default simulator: both scenarios driven by the expert.
+## The main job: the quick end-to-end pipeline on Overtake (record demonstrations with the
+## surrogate human, pretrain PTA, fine-tune with PTA-RLHG, test protocol, report), on a local Ray.
 demo: install
+	$(PY) -m pipeline.study --profile=demo
+
+## The whole study as a resumable Ray sweep (RAY_ADDRESS=... for a cluster):
+## make reproduce PROFILE=quick|paper
+PROFILE ?= quick
+reproduce: install
+	$(PY) -m pipeline.study --profile=$(PROFILE)
+
+## Table II and the paper's figures from the runs under RUNS:
+## make report RUNS=outputs/study-quick OUT=reports/study-quick
+RUNS ?= outputs
+report: install
+	$(PY) -m evaluation.report --runs=$(RUNS) --out=$(if $(filter command line,$(origin OUT)),$(OUT),reports/latest)
+
+## Both scenarios driven by the scripted expert (what make demo was before the pipeline existed).
+expert-demo: install
 	$(PY) -m scenarios.drive --scenario=overtake --driver=expert --episodes=$(EPISODES) --seed=$(SEED)
 	$(PY) -m scenarios.drive --scenario=left_turn --driver=expert --episodes=$(EPISODES) --seed=$(SEED)
 
@@ -64,8 +81,9 @@ finetune: install
 ## The paper's test protocol (no guidance, density 0.6-0.8, blind spot, disjoint seeds):
 ## make evaluate CHECKPOINT=outputs/overtake/pta-bc EPISODES=50 SEEDS=3 OUT=outputs/eval/overtake-pta-bc
 SEEDS ?= 3
+BLIND_SPOT ?= empty
 evaluate: install
-	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) \
+	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) --blind_spot=$(BLIND_SPOT) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/eval/$(notdir $(CHECKPOINT)))
 
 ## Share a dataset or a checkpoint on the Hugging Face Hub, or bring a dataset into datasets/:

@@ -38,13 +38,16 @@ class EvaluateConfig:
     """Lowest traffic density, as a fraction of training (paper: 60%)."""
     density_high: float = 0.8
     """Highest traffic density (paper: 80%)."""
-    blind_spot: bool = True
-    """Black out a region of the camera (paper V-A)."""
+    blind_spot: str = "empty"
+    """The camera's blind spot (paper V-A): empty (nothing perceived in the region: it shows the
+    bare surface), black (a dead patch of the sensor) or none."""
     out: str = "outputs/eval/overtake-pta-bc"
     """Folder for episodes.csv and metrics.json."""
 
 
 def evaluate(config: EvaluateConfig) -> dict:
+    if config.blind_spot not in ("none", "empty", "black"):
+        raise ValueError(f"--blind_spot must be none, empty or black, got {config.blind_spot!r}")
     if not 0.0 < config.density_low <= config.density_high <= 2.0:
         raise ValueError("need 0 < density_low <= density_high <= 2")
     folder = checkpoint_folder(config.checkpoint)
@@ -60,7 +63,7 @@ def evaluate(config: EvaluateConfig) -> dict:
             scenario,
             evaluation_seeds(seed, config.episodes),
             densities=list(densities),
-            blind_spot=config.blind_spot,
+            blind_spot=False if config.blind_spot == "none" else config.blind_spot,
         )
         rows += [{"evaluation_seed": seed, **row} for row in seed_rows]
         per_seed.append({"evaluation_seed": seed, **metrics(seed_rows)})

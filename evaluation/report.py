@@ -141,12 +141,22 @@ def t_interval(values: list[float]) -> tuple[float, float]:
     return mean, float(t * np.std(values, ddof=1) / math.sqrt(len(values)))
 
 
-def table_ii(runs: list[Run]) -> dict:
-    """method -> scenario -> pooled test metrics with 95% intervals across seed units."""
+def blind_spot_of(test: dict) -> str:
+    """The blind-spot mode a test ran under (none, empty or black)."""
+    return str(test["protocol"].get("blind_spot", "none"))
+
+
+def table_ii(runs: list[Run], blind_spot: str | None = None) -> dict:
+    """method -> scenario -> pooled test metrics with 95% intervals across seed units, from the
+    tests under one blind-spot mode (default: the mode most tests used)."""
+    modes = [blind_spot_of(t) for r in runs for t in r.tests]
+    if blind_spot is None and modes:
+        blind_spot = max(set(modes), key=modes.count)
     units: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for run in runs:
         for test in run.tests:
-            units[(run.method, run.scenario)] += test["per_seed"]
+            if blind_spot_of(test) == blind_spot:
+                units[(run.method, run.scenario)] += test["per_seed"]
     table: dict = defaultdict(dict)
     for (method, scenario), per_seed in units.items():
         cell = {"units": len(per_seed), "episodes": int(sum(u["episodes"] for u in per_seed))}
@@ -168,7 +178,7 @@ def _ordered(methods) -> list[str]:
     return known + sorted(set(methods) - set(known))
 
 
-def _table_markdown(table: dict) -> str:
+def table_markdown(table: dict) -> str:
     scenarios = [s for s in SCENARIOS if any(s in row for row in table.values())]
     head = "| Method | " + " | ".join(
         f"{s} Coll. (%) | {s} Succ. (%) | {s} Dis. (m)" for s in scenarios
@@ -182,9 +192,13 @@ def _table_markdown(table: dict) -> str:
                 cells += ["not run"] * 3
                 continue
             c, s, d = cell["collision_rate"], cell["success_rate"], cell["distance_mean"]
+
+            def interval(metric: dict, units: int = cell["units"]) -> str:
+                return f"{metric['mean']:.1f}" + (f" ± {metric['ci95']:.1f}" if units > 1 else "")
+
             cells += [
-                f"{c['mean']:.1f} ± {c['ci95']:.1f}",
-                f"{s['mean']:.1f} ± {s['ci95']:.1f}",
+                interval(c),
+                interval(s),
                 f"{d['mean']:.1f} ± {cell['distance_std']:.1f}",
             ]
         lines.append(f"| {METHOD_NAMES.get(method, method)} | " + " | ".join(cells) + " |")
@@ -357,9 +371,10 @@ def report(config: ReportConfig) -> Path:
         )
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    table = table_ii(runs)
+    modes = sorted({blind_spot_of(t) for r in runs for t in r.tests})
+    tables = {mode: table_ii(runs, mode) for mode in modes}
     made = figures(runs, out, config)
-    (out / "table_ii.json").write_text(json.dumps(table, indent=2) + "\n")
+    (out / "table_ii.json").write_text(json.dumps(tables, indent=2) + "\n")
     lines = [
         f"# {config.title}",
         "",
@@ -369,13 +384,15 @@ def report(config: ReportConfig) -> Path:
         "## Table II: test results",
         "",
         "Test protocol (`make evaluate`): no guidance, traffic density 60-80% of training, "
-        "blind spot, seeds disjoint from training. Coll. and Succ.: mean ± 95% t-interval "
-        "across (training run, evaluation seed) units; Dis.: mean ± std over test episodes.",
-        "",
-        _table_markdown(table) if table else "No test results found (run `make evaluate`).",
+        "seeds disjoint from training, the camera's blind spot as named. Coll. and Succ.: mean "
+        "± 95% t-interval across (training run, evaluation seed) units (no interval with one "
+        "unit); Dis.: mean ± std over test episodes.",
         "",
     ]
-    if table:
+    if not tables:
+        lines += ["No test results found (run `make evaluate`).", ""]
+    for mode, table in tables.items():
+        lines += [f"### Blind spot: {mode}", "", table_markdown(table), ""]
         lines += [
             "| Method | scenario | units | test episodes |",
             "|---|---|---|---|",
@@ -389,7 +406,7 @@ def report(config: ReportConfig) -> Path:
     lines += [
         "The paper's Table II (CARLA, 500 episodes per run, a person as guide), for comparison:",
         "",
-        _paper_markdown(list(table)),
+        _paper_markdown([m for t in tables.values() for m in t]),
         "",
         "## Runs and their guides",
         "",

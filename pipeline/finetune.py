@@ -127,6 +127,10 @@ class FinetuneConfig:
     """torch CPU threads."""
     density: float = 1.0
     """Training traffic density."""
+    human_replay: bool = False
+    """Guided methods: preload the dataset's demonstrations into the replay buffer as human
+    transitions (I = 1, no penalty), so the supervised term of Eq. 15 and the human priority of
+    the replay act on them too. Not in Algorithm 1 (its buffer starts empty)."""
     actor_warmup: int = 2000
     """Critic-only updates before a pretrained actor is fine-tuned (0 for from-scratch methods)."""
     actor_lr: float | None = None
@@ -237,7 +241,7 @@ def finetune(config: FinetuneConfig) -> dict:
     else:
         if (out / CHECKPOINT).exists():
             raise FileExistsError(f"{out} holds a run already: pass --resume=true or another --out")
-    if method.demonstrations:
+    if method.demonstrations or (method.guidance and config.human_replay):
         add_to_buffer(buffer, demonstrations(Path(config.demonstrations or config.dataset)), None)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")

@@ -23,7 +23,7 @@ def evaluate_policy(
     scenario: str,
     seeds: list[int],
     densities: list[float] | None = None,
-    blind_spot: bool = False,
+    blind_spot: bool | str = False,
     progress: bool = True,
 ) -> list[dict]:
     """One row per episode: outcome, survival distance, return and smoothness."""

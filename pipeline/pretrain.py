@@ -61,6 +61,10 @@ class PretrainConfig:
     shift: int = 4
     """Random translation of the training frames by up to this many pixels (0: none). Not in the
     paper: with 20 demonstrations the actor otherwise memorises exact pixel positions."""
+    erase: float = 0.0
+    """Chance per sample of random erasing (Zhong et al. 2017): a rectangle of 10-40% of each
+    side, anywhere, in both frames, filled with one random grey. Not in the paper: generic
+    occlusion robustness, off by default (see the README's evaluation section)."""
     keep_best: bool = True
     """Save the weights of the lowest validation loss seen (early stopping), not the last ones."""
 
@@ -83,6 +87,29 @@ def random_shift(pixels: torch.Tensor, pad: int, generator: torch.Generator) -> 
     batch = torch.arange(n)[:, None, None, None]
     channel = torch.arange(pixels.shape[1])[None, :, None, None]
     return padded[batch, channel, rows, cols]
+
+
+def random_erase(pixels: torch.Tensor, chance: float, generator: torch.Generator) -> torch.Tensor:
+    """Erase one random rectangle per chosen sample, the same in every frame of its stack."""
+    if chance == 0.0:
+        return pixels
+    n, _, h, w = pixels.shape
+    chosen = torch.rand(n, generator=generator) < chance
+    size_h = (torch.rand(n, generator=generator) * 0.3 + 0.1) * h
+    size_w = (torch.rand(n, generator=generator) * 0.3 + 0.1) * w
+    top = torch.rand(n, generator=generator) * (h - size_h)
+    left = torch.rand(n, generator=generator) * (w - size_w)
+    rows = torch.arange(h)[None, :, None]
+    cols = torch.arange(w)[None, None, :]
+    inside = (
+        (rows >= top[:, None, None])
+        & (rows < (top + size_h)[:, None, None])
+        & (cols >= left[:, None, None])
+        & (cols < (left + size_w)[:, None, None])
+        & chosen[:, None, None]
+    )[:, None]
+    fill = torch.rand(n, generator=generator)[:, None, None, None].expand_as(pixels)
+    return torch.where(inside, fill, pixels)
 
 
 def validation_loss(actor: torch.nn.Module, data: Transitions, batch_size: int) -> float:
@@ -128,6 +155,7 @@ def pretrain(config: PretrainConfig) -> dict:
     for step in bar:
         rows = rng.integers(0, len(train), size=config.batch_size)
         pixels = random_shift(to_pixels(torch.from_numpy(train.state[rows])), config.shift, shifts)
+        pixels = random_erase(pixels, config.erase, shifts)
         prediction = actor.forward_pixels(pixels)
         loss = torch.mean((prediction - torch.from_numpy(train.action[rows])) ** 2)
         optimizer.zero_grad(set_to_none=True)

@@ -59,7 +59,7 @@ class Profile:
 PROFILES = {
     "paper": Profile(demos=20, bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=3),
-    "quick": Profile(demos=20, bc_steps=2000, episodes=40, seeds=(0, 1, 2), test_episodes=20,
+    "quick": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=1),
     "demo": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
@@ -312,8 +312,9 @@ def study(config: StudyConfig) -> dict:
             "them (finished trials are kept)"
         )
     if config.report:
-        from evaluation.report import ReportConfig, report
+        from evaluation.report import ReportConfig, discover, report, table_ii, table_markdown
 
+        summary["table"] = table_markdown(table_ii(discover(root)))
         summary["report"] = str(
             report(
                 ReportConfig(
@@ -334,6 +335,8 @@ def _remote_trial(trial: Trial, log_root: Path, *needs) -> dict:
 def main() -> None:
     config = draccus.parse(config_class=StudyConfig)
     summary = study(config)
+    if "table" in summary:
+        print(summary["table"])
     print(
         f"study {config.profile}: ran {len(summary['ran'])}, skipped {len(summary['skipped'])} "
         f"already finished; runs in {summary['root']}"

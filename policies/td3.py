@@ -51,6 +51,10 @@ class TD3Config:
     """w_I of Eq. 15. Actions live in [-1, 1], so the squared error is at most 4 and typically
     0.01-0.5, the same order as the Q changes the -Q term asks for at gamma 0.95 with the
     scenarios' rewards: 1.0 lets human actions pull the actor without drowning the critic."""
+    q_scale: float = 0.0
+    """0: the paper's ``-Q`` term. > 0: ``-q_scale * Q / mean|Q|`` (the batch's, detached), TD3+BC's
+    normalisation (Fujimoto & Gu 2021, 2.5 there): the supervised term then keeps its weight
+    whatever the scale of the returns. Not in the paper."""
     actor_warmup: int = 0
     """Critic updates before the first actor step. A fresh critic's action gradient is noise;
     followed by a pretrained actor it undoes the pretraining (measured: README)."""
@@ -66,8 +70,10 @@ class TD3Config:
             raise ValueError(f"need 0 <= gamma <= 1 and 0 < tau <= 1, got {self.gamma}, {self.tau}")
         if min(self.actor_lr, self.critic_lr, self.lr_decay) <= 0.0:
             raise ValueError("learning rates and lr_decay must be positive")
-        if min(self.policy_noise, self.noise_clip, self.w_intervention) < 0.0:
-            raise ValueError("policy_noise, noise_clip and w_intervention must be non-negative")
+        if min(self.policy_noise, self.noise_clip, self.w_intervention, self.q_scale) < 0.0:
+            raise ValueError(
+                "policy_noise, noise_clip, w_intervention and q_scale must be non-negative"
+            )
 
 
 BATCH_KEYS = ("state", "action", "reward", "next_state", "done", "is_intervention", "weight")
@@ -195,6 +201,8 @@ class TD3Learner:
             features = self.critic.features(pixels)
         q1 = self.critic.head(features, policy_action)[0]
         loss = -q1.mean()
+        if self.config.q_scale > 0.0:
+            loss = loss * (self.config.q_scale / q1.detach().abs().mean().clamp_min(1e-6))
         if self.config.human_guidance:
             squared_error = ((action.to(policy_action.dtype) - policy_action) ** 2).sum(dim=-1)
             guided = is_intervention.to(policy_action.dtype) * squared_error

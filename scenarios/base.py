@@ -16,7 +16,7 @@ from highway_env.envs.common.action import ActionType
 from highway_env.envs.common.graphics import EnvViewer
 from highway_env.envs.common.observation import ObservationType
 
-from scenarios.config import REWARD_TERMS, CameraConfig, RewardConfig
+from scenarios.config import BLIND_SPOT_MODES, REWARD_TERMS, CameraConfig, RewardConfig
 from scenarios.geometry import NO_CONFLICT_TTC, time_to_collision
 
 STATE_FIELDS = (
@@ -113,7 +113,7 @@ class DrivingScenario(AbstractEnv):
     def __init__(
         self,
         density: float = 1.0,
-        blind_spot: bool = False,
+        blind_spot: bool | str = False,
         reward: RewardConfig | None = None,
         config: dict | None = None,
         render_mode: str | None = None,
@@ -126,8 +126,13 @@ class DrivingScenario(AbstractEnv):
             )
         if not isinstance(density, int | float) or not 0.0 < float(density) <= 2.0:
             raise ValueError(f"density must be a number in (0, 2], got {density!r}")
-        if not isinstance(blind_spot, bool):
-            raise TypeError(f"blind_spot must be True or False, got {blind_spot!r}")
+        if blind_spot is True:
+            blind_spot = BLIND_SPOT_MODES[0]
+        if blind_spot is not False and blind_spot not in BLIND_SPOT_MODES:
+            raise TypeError(
+                f"blind_spot must be False, True (= 'empty') or one of {BLIND_SPOT_MODES}, "
+                f"got {blind_spot!r}"
+            )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
@@ -330,7 +335,7 @@ class DrivingScenario(AbstractEnv):
 
     # --- camera ---------------------------------------------------------------------------------
     def camera_image(self) -> np.ndarray:
-        """The ego-centred RGB frame, (H, W, 3) uint8, with the blind spot blacked out if set."""
+        """The ego-centred RGB frame, (H, W, 3) uint8, with the blind spot hidden if set."""
         if self._camera_viewer is None:
             viewer_config = dict(self.config)
             viewer_config.update(
@@ -349,7 +354,8 @@ class DrivingScenario(AbstractEnv):
         if self.blind_spot:
             x0, y0, x1, y1 = self.camera.blind_spot
             h, w = image.shape[:2]
-            image[int(y0 * h) : int(y1 * h), int(x0 * w) : int(x1 * w)] = 0
+            fill = self.camera.empty_colour if self.blind_spot == "empty" else (0, 0, 0)
+            image[int(y0 * h) : int(y1 * h), int(x0 * w) : int(x1 * w)] = fill
         return np.ascontiguousarray(image, dtype=np.uint8)
 
     def close(self) -> None:

@@ -43,7 +43,14 @@ class CameraConfig:
     centering: tuple[float, float] = (0.3, 0.5)
     """Where the ego sits in the image, as fractions of width and height."""
     blind_spot: tuple[float, float, float, float] = (0.0, 0.0, 0.25, 0.45)
-    """Region blacked out when ``blind_spot=True``: (x0, y0, x1, y1) as fractions of the image."""
+    """Region hidden when the blind spot is on: (x0, y0, x1, y1) as fractions of the image."""
+    empty_colour: tuple[int, int, int] = (100, 100, 100)
+    """RGB of highway-env's bare world surface: what a hidden region shows in ``"empty"`` mode."""
+
+
+BLIND_SPOT_MODES = ("empty", "black")
+"""How the blind spot hides its region: ``empty`` shows the bare surface (nothing is perceived
+there: vehicles and markings vanish), ``black`` a dead patch of the sensor (a black block)."""
 
 
 REWARD_TERMS = ("success", "collision", "route_off", "speed", "comfort")

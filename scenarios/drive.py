@@ -35,8 +35,8 @@ class DriveConfig:
     """Episode i uses reset seed ``seed + i``; the random driver draws from ``seed`` too."""
     density: float = 1.0
     """Traffic density as a fraction of the training traffic."""
-    blind_spot: bool = False
-    """Black out the camera's blind-spot region (test-time variant)."""
+    blind_spot: str | None = None
+    """Hide the camera's blind-spot region (test-time variant): empty or black (None: off)."""
     json: str | None = None
     """Write the summary as a JSON object to this path."""
     progress: bool = True
@@ -50,7 +50,9 @@ def drive(config: DriveConfig) -> dict:
         raise ValueError(f"unknown driver {config.driver!r}; choose one of {list(DRIVERS)}")
     if config.episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {config.episodes}")
-    env = gym.make(ENV_IDS[config.scenario], density=config.density, blind_spot=config.blind_spot)
+    env = gym.make(
+        ENV_IDS[config.scenario], density=config.density, blind_spot=config.blind_spot or False
+    )
     expert = make_expert(config.scenario) if config.driver == "expert" else None
     rng = np.random.default_rng(config.seed)
     outcomes = {"success": 0, "collision": 0, "route_off": 0, "wrong_destination": 0}

@@ -82,16 +82,37 @@ def test_out_of_range_action_is_clipped(env_id):
 
 
 @pytest.mark.parametrize("env_id", IDS)
-def test_blind_spot_blacks_out_its_region(env_id):
-    plain = gym.make(env_id).reset(seed=5)[0]["image"]
-    blind = gym.make(env_id, blind_spot=True).reset(seed=5)[0]["image"]
-    x0, y0, x1, y1 = gym.make(env_id).unwrapped.camera.blind_spot
+@pytest.mark.parametrize("mode", [True, "empty", "black"])
+def test_blind_spot_hides_its_region_and_nothing_else(env_id, mode):
+    def frame_after_20_steps(env):
+        env.reset(seed=5)
+        for _ in range(20):  # into the intersection, where the left-turn region shows road
+            obs = env.step(np.array([0.6 if env_id == IDS[1] else 0.0]))[0]
+        return obs["image"]
+
+    plain = frame_after_20_steps(gym.make(env_id))
+    blind = frame_after_20_steps(gym.make(env_id, blind_spot=mode))
+    camera = gym.make(env_id).unwrapped.camera
+    x0, y0, x1, y1 = camera.blind_spot
     region = (slice(int(y0 * 45), int(y1 * 45)), slice(int(x0 * 80), int(x1 * 80)))
-    assert (blind[region] == 0).all()
-    assert plain[region].any()
+    fill = (0, 0, 0) if mode == "black" else camera.empty_colour
+    assert (blind[region] == np.array(fill, np.uint8)).all()
+    assert (plain[region] != np.array(fill, np.uint8)).any(), "the region shows something"
     outside = np.ones(plain.shape[:2], bool)
     outside[region] = False
     np.testing.assert_array_equal(plain[outside], blind[outside])
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_the_empty_colour_is_the_bare_world_surface(env_id):
+    image = gym.make(env_id).reset(seed=5)[0]["image"]
+    colours, counts = np.unique(image.reshape(-1, 3), axis=0, return_counts=True)
+    assert tuple(colours[counts.argmax()]) == gym.make(env_id).unwrapped.camera.empty_colour
+
+
+def test_an_unknown_blind_spot_mode_is_refused():
+    with pytest.raises(TypeError, match="blind_spot must be"):
+        gym.make(IDS[0], blind_spot="grey")
 
 
 @pytest.mark.parametrize("env_id", IDS)
