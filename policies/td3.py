@@ -7,8 +7,9 @@ One :meth:`TD3Learner.update` is one pass of Algorithm 1's update lines on a sam
   human's ``a^H`` wherever the human intervened (Eq. 10/14), weighted by the prioritized-replay
   importance weights ``w``;
 - every ``policy_delay``-th update ("if delay end"): the actor on
-  ``mean(-Q1(s, pi(s)) + I w_I ||a - pi(s)||^2)`` (Eq. 15, with the squared error of the Hug-RL
-  code; ``human_guidance=False`` drops the second term: plain TD3, Eq. 11), then the soft target
+  ``mean(-Q1(s, pi(s))) + w_I sum(I ||a - pi(s)||^2)`` (Eq. 15, with the squared error summed
+  over the intervention samples as in the Hug-RL code; ``human_guidance=False`` drops the second
+  term: plain TD3, Eq. 11), then the soft target
   update of Eq. 12 for actor and critics.
 
 Reward shaping (Eq. 16) happens where transitions are stored, not here: ``reward`` is used as is.
@@ -47,10 +48,12 @@ class TD3Config:
     """Critic updates per actor and target update."""
     human_guidance: bool = True
     """Add the supervised term of Eq. 15 on intervention samples; False gives plain TD3."""
-    w_intervention: float = 1.0
-    """w_I of Eq. 15. Actions live in [-1, 1], so the squared error is at most 4 and typically
-    0.01-0.5, the same order as the Q changes the -Q term asks for at gamma 0.95 with the
-    scenarios' rewards: 1.0 lets human actions pull the actor without drowning the critic."""
+    w_intervention: float = 3.0
+    """w_I of Eq. 15. The squared error is *summed* over the batch's intervention samples while
+    ``-Q`` is averaged, as in the Hug-RL code (``3 * sum``): where there is human data the
+    supervised term dominates. Measured (README, "Fine-tuning"): with a batch mean instead
+    (128 times weaker at equal w_I), 60 episodes from TEBC left 0% success at training density;
+    with the sum, 60%."""
     q_scale: float = 0.0
     """0: the paper's ``-Q`` term. > 0: ``-q_scale * Q / mean|Q|`` (the batch's, detached), TD3+BC's
     normalisation (Fujimoto & Gu 2021, 2.5 there): the supervised term then keeps its weight
@@ -185,7 +188,7 @@ class TD3Learner:
     def actor_loss(
         self, state: torch.Tensor, action: torch.Tensor, is_intervention: torch.Tensor
     ) -> torch.Tensor:
-        """Eq. 15: ``mean(-Q1(s, pi(s)) + I w_I ||a - pi(s)||^2)`` for a state in [0, 255]."""
+        """Eq. 15: ``mean(-Q1(s, pi(s))) + w_I sum(I ||a - pi(s)||^2)`` for a state in [0, 255]."""
         return self.actor_loss_on_pixels(to_pixels(state), action, is_intervention)
 
     def actor_loss_on_pixels(
@@ -206,7 +209,7 @@ class TD3Learner:
         if self.config.human_guidance:
             squared_error = ((action.to(policy_action.dtype) - policy_action) ** 2).sum(dim=-1)
             guided = is_intervention.to(policy_action.dtype) * squared_error
-            loss = loss + self.config.w_intervention * guided.mean()
+            loss = loss + self.config.w_intervention * guided.sum()
         return loss
 
     @torch.no_grad()

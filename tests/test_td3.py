@@ -54,7 +54,7 @@ def test_interventions_add_the_supervised_term_of_eq_15():
     assert 0 < guided.sum() < len(guided)
     loss = learner.actor_loss(state, action, guided)
     policy_action = learner.actor(state)
-    supervised = (guided.float() * ((action - policy_action) ** 2).sum(-1)).mean()
+    supervised = (guided.float() * ((action - policy_action) ** 2).sum(-1)).sum()
     expected = -q1_of_policy(learner, state).mean() + 0.7 * supervised
     torch.testing.assert_close(loss, expected)
     # Plain TD3 (human_guidance off) ignores the interventions.
