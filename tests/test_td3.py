@@ -64,6 +64,31 @@ def test_interventions_add_the_supervised_term_of_eq_15():
     )
 
 
+def test_the_supervised_term_is_summed_so_it_does_not_shrink_with_the_batch():
+    """Hug-RL's reduction: one guided sample weighs the same in a batch of 16 as in one of 64."""
+    learner = make_learner()
+    small, large = make_batch(size=16, interventions=0.0), make_batch(size=64, interventions=0.0)
+    small["is_intervention"][0] = True
+    large["is_intervention"][:16] = small["is_intervention"]
+    large["state"][:16], large["action"][:16] = small["state"], small["action"]
+
+    def supervised(batch):
+        args = (batch["state"], batch["action"])
+        with_term = learner.actor_loss(*args, batch["is_intervention"])
+        return with_term - learner.actor_loss(*args, torch.zeros_like(batch["is_intervention"]))
+
+    torch.testing.assert_close(supervised(small), supervised(large))
+    assert supervised(small) > 0
+
+
+def test_q_scale_normalises_the_q_term_like_td3_bc():
+    learner = make_learner(q_scale=2.5)
+    batch = make_batch(interventions=0.0)
+    q1 = q1_of_policy(learner, batch["state"])
+    loss = learner.actor_loss(batch["state"], batch["action"], batch["is_intervention"])
+    torch.testing.assert_close(loss, -2.5 * q1.mean() / q1.abs().mean())
+
+
 def test_critic_loss_falls_on_a_fixed_batch():
     learner = make_learner(critic_lr=1e-3)
     batch = make_batch(size=32)
