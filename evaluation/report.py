@@ -230,16 +230,29 @@ def _moving_average(values: np.ndarray, window: int) -> np.ndarray:
     return np.concatenate([head, np.convolve(values, kernel, mode="valid")])
 
 
-def _series(runs: list[Run], key: str, smooth: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std over seeds of a smoothed per-episode column, cut to the shortest run."""
-    length = min(len(r.episodes) for r in runs)
+def _series(
+    runs: list[Run], key: str, smooth: int, guided_only: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std over seeds of a smoothed per-episode column, cut to the shortest run
+    (``guided_only``: the episodes a guide supervised, before the unguided tail)."""
+    rows = [[e for e in r.episodes if e["guided"] == "True"] if guided_only else r.episodes
+            for r in runs]  # fmt: skip
+    length = min(len(r) for r in rows)
     curves = np.array(
-        [
-            _moving_average(np.array([float(e[key]) for e in r.episodes[:length]]), smooth)
-            for r in runs
-        ]
+        [_moving_average(np.array([float(e[key]) for e in r[:length]]), smooth) for r in rows]
     )
     return curves.mean(axis=0), curves.std(axis=0)
+
+
+def _unguided_from(runs: list[Run]) -> int | None:
+    """First episode of the unguided tail of guided runs (None if no run was guided)."""
+    starts = [
+        next(k for k, e in enumerate(r.episodes) if e["guided"] != "True")
+        for r in runs
+        if any(e["guided"] == "True" for e in r.episodes)
+        and any(e["guided"] != "True" for e in r.episodes)
+    ]
+    return min(starts) if starts else None
 
 
 def _final(run: Run, key: str, window: int | None) -> list[float]:
@@ -265,6 +278,10 @@ def figures(runs: list[Run], out: Path, config: ReportConfig) -> dict[str, list[
                     x = np.arange(len(mean))
                     ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
                     ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+                tail = _unguided_from(here)
+                if tail is not None:
+                    ax.axvline(tail, color="grey", linestyle="--", linewidth=1)
+                    ax.text(tail, ax.get_ylim()[1], " guidance off", va="top", fontsize=7)
                 ax.set(xlabel="episode", ylabel=label, title=f"{scenario}: training {label}")
                 ax.legend(fontsize=7)
                 name = f"{scenario}-training-{key}.png"
@@ -295,12 +312,14 @@ def figures(runs: list[Run], out: Path, config: ReportConfig) -> dict[str, list[
             if guided:
                 fig, ax = plt.subplots(figsize=(6, 3.6))
                 for method in guided:
-                    mean, std = _series(by_method[method], "interventions", config.smooth)
+                    mean, std = _series(
+                        by_method[method], "interventions", config.smooth, guided_only=True
+                    )
                     x = np.arange(len(mean))
                     ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
                     ax.fill_between(x, mean - std, mean + std, alpha=0.2)
                 ax.set(
-                    xlabel="episode",
+                    xlabel="guided episode",
                     ylabel="interventions per episode",
                     title=f"{scenario}: intervention frequency (guided episodes)",
                 )

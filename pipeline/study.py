@@ -50,6 +50,9 @@ class Profile:
     """Test episodes per evaluation seed."""
     test_seeds: int
     """Evaluation seeds per policy."""
+    extra_blind_spots: tuple[str, ...] = ()
+    """Blind-spot modes tested besides the protocol's (``empty``), e.g. ``none`` to tell the
+    blind spot's effect from the lower traffic's; written to ``<run>/test-<mode>/``."""
     scenarios: tuple[str, ...] = ("overtake", "left_turn")
     methods: tuple[str, ...] = tuple(METHODS)
     baselines: tuple[str, ...] = ("bc", "tebc")
@@ -60,7 +63,7 @@ PROFILES = {
     "paper": Profile(demos=20, bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=3),
     "quick": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
-                     test_seeds=1),
+                     test_seeds=1, extra_blind_spots=("none",)),
     "demo": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
                     baselines=("tebc",)),
@@ -95,6 +98,8 @@ class StudyConfig:
     """Test episodes per evaluation seed (default: the profile's)."""
     test_seeds: int | None = None
     """Evaluation seeds (default: the profile's)."""
+    extra_blind_spots: list[str] | None = None
+    """Blind-spot modes tested besides the protocol's (default: the profile's; ``[]``: none)."""
     cpus: int | None = None
     """CPUs of the local Ray (default: all); ignored when RAY_ADDRESS names a cluster."""
     report: bool = True
@@ -131,12 +136,16 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
         "bc_steps": config.bc_steps,
         "test_episodes": config.test_episodes,
         "test_seeds": config.test_seeds,
+        "extra_blind_spots": config.extra_blind_spots,
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
     unknown = set(profile.methods) - set(METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
+    unknown = set(profile.extra_blind_spots) - {"none", "black"}
+    if unknown:
+        raise ValueError(f"unknown blind-spot modes {sorted(unknown)}; choose from none, black")
     unknown = set(profile.baselines) - set(BC_POLICIES)
     if unknown:
         raise ValueError(f"unknown baselines {sorted(unknown)}; choose from {list(BC_POLICIES)}")
@@ -210,22 +219,25 @@ def plan(profile: Profile, root: Path, datasets: Path) -> list[Trial]:
                 name = f"{scenario}/{method}-s{seed}"
                 trials.append(Trial(name, folder, command, needs, resumable=True))
                 tested.append((name, folder))
+        modes = [("test", "empty")] + [(f"test-{m}", m) for m in profile.extra_blind_spots]
         for name, folder in tested:
-            trials.append(
-                Trial(
-                    f"{name}/test",
-                    folder / "test",
-                    python
-                    + [
-                        "evaluation.evaluate",
-                        f"--checkpoint={folder}",
-                        f"--episodes={profile.test_episodes}",
-                        f"--seeds={profile.test_seeds}",
-                        f"--out={folder / 'test'}",
-                    ],
-                    needs=[name],
+            for subfolder, mode in modes:
+                trials.append(
+                    Trial(
+                        f"{name}/{subfolder}",
+                        folder / subfolder,
+                        python
+                        + [
+                            "evaluation.evaluate",
+                            f"--checkpoint={folder}",
+                            f"--episodes={profile.test_episodes}",
+                            f"--seeds={profile.test_seeds}",
+                            f"--blind_spot={mode}",
+                            f"--out={folder / subfolder}",
+                        ],
+                        needs=[name],
+                    )
                 )
-            )
     return trials
 
 

@@ -18,6 +18,7 @@ TINY = dict(
     bc_steps=20,
     test_episodes=2,
     test_seeds=1,
+    extra_blind_spots=["none"],
     cpus=2,
     report=False,
 )
@@ -35,6 +36,7 @@ def test_the_sweep_runs_its_trials_on_ray_and_skips_them_when_rerun(tiny_study):
     config, first = tiny_study
     names = {"overtake/record", "overtake/tebc", "overtake/pta-rlhg-s0"}
     names |= {"overtake/tebc/test", "overtake/pta-rlhg-s0/test"}
+    names |= {"overtake/tebc/test-none", "overtake/pta-rlhg-s0/test-none"}
     assert set(first["ran"]) == names and not first["failed"]
     trials = plan(*resolve(config))
     marks = {t.name: (t.folder / "trial.json").stat().st_mtime_ns for t in trials}
@@ -63,6 +65,7 @@ def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study,
     assert collision == pytest.approx(100 * metrics["pooled"]["collision_rate"], abs=0.05)
     assert "| PTA-RLHG | overtake | 0 | 3 | surrogate human (a scripted stand-in" in text
     assert "profile: **quick**" in text
+    assert "### Blind spot: empty" in text and "### Blind spot: none" in text
     for name in ("training-return", "training-distance", "final-episodes", "interventions"):
         figure = tmp_path / "report" / f"overtake-{name}.png"
         assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
