@@ -282,11 +282,16 @@ def figures(runs: list[Run], out: Path, config: ReportConfig) -> dict[str, list[
                 if tail is not None:
                     ax.axvline(tail, color="grey", linestyle="--", linewidth=1)
                     ax.text(tail, ax.get_ylim()[1], " guidance off", va="top", fontsize=7)
-                ax.set(xlabel="episode", ylabel=label, title=f"{scenario}: training {label}")
-                ax.legend(fontsize=7)
-                name = f"{scenario}-training-{key}.png"
-                _save(fig, out / name)
-                made[scenario].append(name)
+                made[scenario].append(
+                    _finish(
+                        fig,
+                        ax,
+                        out / f"{scenario}-training-{key}.png",
+                        xlabel="episode",
+                        ylabel=label,
+                        title=f"{scenario}: training {label}",
+                    )
+                )
 
             fig, (box, bars) = plt.subplots(1, 2, figsize=(9, 3.6))
 
@@ -318,15 +323,16 @@ def figures(runs: list[Run], out: Path, config: ReportConfig) -> dict[str, list[
                     x = np.arange(len(mean))
                     ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
                     ax.fill_between(x, mean - std, mean + std, alpha=0.2)
-                ax.set(
-                    xlabel="guided episode",
-                    ylabel="interventions per episode",
-                    title=f"{scenario}: intervention frequency (guided episodes)",
+                made[scenario].append(
+                    _finish(
+                        fig,
+                        ax,
+                        out / f"{scenario}-interventions.png",
+                        xlabel="guided episode",
+                        ylabel="interventions per episode",
+                        title=f"{scenario}: intervention frequency (guided episodes)",
+                    )
                 )
-                ax.legend(fontsize=7)
-                name = f"{scenario}-interventions.png"
-                _save(fig, out / name)
-                made[scenario].append(name)
 
         tested = [r for r in runs if r.scenario == scenario and r.tests]
         if tested:
@@ -344,15 +350,16 @@ def figures(runs: list[Run], out: Path, config: ReportConfig) -> dict[str, list[
                     label=METHOD_NAMES.get(method, method),
                 )
             axis = "lateral" if scenario == "overtake" else "longitudinal"
-            ax.set(
-                xlabel=f"mean |{axis} acceleration| per test episode (m/s²)",
-                ylabel="frequency density",
-                title=f"{scenario}: driving smoothness (test)",
+            made[scenario].append(
+                _finish(
+                    fig,
+                    ax,
+                    out / f"{scenario}-smoothness.png",
+                    xlabel=f"mean |{axis} acceleration| per test episode (m/s²)",
+                    ylabel="frequency density",
+                    title=f"{scenario}: driving smoothness (test)",
+                )
             )
-            ax.legend(fontsize=7)
-            name = f"{scenario}-smoothness.png"
-            _save(fig, out / name)
-            made[scenario].append(name)
     return dict(made)
 
 
@@ -362,6 +369,14 @@ def _smoothness(folder: Path) -> list[float]:
         return []
     with path.open() as f:
         return [float(r["smoothness"]) for r in csv.DictReader(f)]
+
+
+def _finish(fig, ax, path: Path, **labels) -> str:
+    """Label the axes, add the legend, save the figure; returns its file name."""
+    ax.set(**labels)
+    ax.legend(fontsize=7)
+    _save(fig, path)
+    return path.name
 
 
 def _save(fig, path: Path) -> None:
