@@ -20,7 +20,7 @@ import draccus
 import numpy as np
 
 from pipeline.policy_eval import evaluate_policy, metrics
-from pipeline.protocol import checkpoint_folder, evaluation_seeds
+from pipeline.protocol import TEST_BLIND_SPOT, checkpoint_folder, evaluation_seeds
 from policies.checkpoint import load_policy
 
 
@@ -38,7 +38,7 @@ class EvaluateConfig:
     """Lowest traffic density, as a fraction of training (paper: 60%)."""
     density_high: float = 0.8
     """Highest traffic density (paper: 80%)."""
-    blind_spot: str = "empty"
+    blind_spot: str = TEST_BLIND_SPOT
     """The camera's blind spot (paper V-A): empty (nothing perceived in the region: it shows the
     bare surface), black (a dead patch of the sensor) or none."""
     out: str = "outputs/eval/overtake-pta-bc"

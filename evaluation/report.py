@@ -28,6 +28,8 @@ import draccus
 import matplotlib
 import numpy as np
 
+from pipeline.protocol import TEST_BLIND_SPOT
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
@@ -146,12 +148,9 @@ def blind_spot_of(test: dict) -> str:
     return str(test["protocol"].get("blind_spot", "none"))
 
 
-def table_ii(runs: list[Run], blind_spot: str | None = None) -> dict:
+def table_ii(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT) -> dict:
     """method -> scenario -> pooled test metrics with 95% intervals across seed units, from the
-    tests under one blind-spot mode (default: the mode most tests used)."""
-    modes = [blind_spot_of(t) for r in runs for t in r.tests]
-    if blind_spot is None and modes:
-        blind_spot = max(set(modes), key=modes.count)
+    tests under one blind-spot mode (default: the protocol's)."""
     units: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for run in runs:
         for test in run.tests:

@@ -30,6 +30,8 @@ from pathlib import Path
 import draccus
 
 from pipeline.finetune import METHODS
+from pipeline.protocol import TEST_BLIND_SPOT
+from pipeline.writer import journal_dir
 
 PRETRAINED_BY = {"pta-rlhg": "tebc", "pta-rl": "tebc", "pa-rlhg": "bc"}
 """Which behaviour-cloned actor a pretrained method starts from."""
@@ -116,6 +118,8 @@ class Trial:
     needs: list[str] = field(default_factory=list)
     resumable: bool = False
     """Fine-tuning: continue from the checkpoint instead of starting again."""
+    clears: list[Path] = field(default_factory=list)
+    """What a fresh (not resumed) run deletes first (default: ``folder``)."""
 
     @property
     def done(self) -> bool:
@@ -172,6 +176,7 @@ def plan(profile: Profile, root: Path, datasets: Path) -> list[Trial]:
                 f"--dataset={demos}",
                 "--seed=0",
             ],
+            clears=[demos, journal_dir(demos)],  # a partial recording would be appended to
         )
         trials.append(record)
         bc_needed = set(profile.baselines) | {
@@ -219,7 +224,8 @@ def plan(profile: Profile, root: Path, datasets: Path) -> list[Trial]:
                 name = f"{scenario}/{method}-s{seed}"
                 trials.append(Trial(name, folder, command, needs, resumable=True))
                 tested.append((name, folder))
-        modes = [("test", "empty")] + [(f"test-{m}", m) for m in profile.extra_blind_spots]
+        modes = [("test", TEST_BLIND_SPOT)]
+        modes += [(f"test-{m}", m) for m in profile.extra_blind_spots]
         for name, folder in tested:
             for subfolder, mode in modes:
                 trials.append(
@@ -248,12 +254,9 @@ def run_trial(trial: Trial, log_root: Path) -> dict:
     command = list(trial.command)
     if trial.resumable and (trial.folder / "pretrained_model").exists():
         command.append("--resume=true")
-    elif trial.name.endswith("/record"):
-        dataset = Path(next(a for a in command if a.startswith("--dataset=")).split("=", 1)[1])
-        shutil.rmtree(dataset, ignore_errors=True)
-        shutil.rmtree(dataset.parent / f".{dataset.name}.journal", ignore_errors=True)
     else:
-        shutil.rmtree(trial.folder, ignore_errors=True)
+        for path in trial.clears or [trial.folder]:
+            shutil.rmtree(path, ignore_errors=True)
     log = log_root / f"{trial.name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -324,19 +327,19 @@ def study(config: StudyConfig) -> dict:
             "them (finished trials are kept)"
         )
     if config.report:
-        from evaluation.report import ReportConfig, discover, report, table_ii, table_markdown
+        from evaluation.report import ReportConfig, report, table_markdown
 
-        summary["table"] = table_markdown(table_ii(discover(root)))
-        summary["report"] = str(
-            report(
-                ReportConfig(
-                    runs=str(root),
-                    out=str(Path("reports") / f"study-{config.profile}"),
-                    title=f"PTA-RLHG study, profile {config.profile}",
-                    profile=config.profile,
-                )
+        path = report(
+            ReportConfig(
+                runs=str(root),
+                out=str(Path("reports") / f"study-{config.profile}"),
+                title=f"PTA-RLHG study, profile {config.profile}",
+                profile=config.profile,
             )
         )
+        tables = json.loads((path.parent / "table_ii.json").read_text())
+        summary["table"] = table_markdown(tables.get(TEST_BLIND_SPOT, {}))
+        summary["report"] = str(path)
     return summary
 
 

@@ -20,15 +20,7 @@ from policies import (
 )
 from policies.networks import TransformerBlock, to_pixels
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny batches gain nothing from a second thread, and two OpenMP threads stall badly when
-    another process holds one of this machine's two cores (tests run beside recordings)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def states(count: int, seed: int = 0) -> torch.Tensor:

@@ -6,15 +6,7 @@ import torch
 
 from policies import PolicyConfig, TD3Config, TD3Learner, TwinCritic, make_actor
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny batches gain nothing from a second thread, and two OpenMP threads stall badly when
-    another process holds one of this machine's two cores (tests run beside recordings)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_learner(seed: int = 0, kind: str = "pta", **td3) -> TD3Learner:
