@@ -81,7 +81,7 @@ finetune: install
 ## The paper's test protocol (no guidance, density 0.6-0.8, blind spot, disjoint seeds):
 ## make evaluate CHECKPOINT=outputs/overtake/pta-bc EPISODES=50 SEEDS=3 OUT=outputs/eval/overtake-pta-bc
 SEEDS ?= 3
-BLIND_SPOT ?= empty
+BLIND_SPOT ?= road_users
 evaluate: install
 	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) --blind_spot=$(BLIND_SPOT) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/eval/$(notdir $(CHECKPOINT)))

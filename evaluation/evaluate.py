@@ -22,6 +22,7 @@ import numpy as np
 from pipeline.policy_eval import evaluate_policy, metrics
 from pipeline.protocol import TEST_BLIND_SPOT, checkpoint_folder, evaluation_seeds
 from policies.checkpoint import load_policy
+from scenarios.config import BLIND_SPOT_MODES
 
 
 @dataclass
@@ -39,15 +40,19 @@ class EvaluateConfig:
     density_high: float = 0.8
     """Highest traffic density (paper: 80%)."""
     blind_spot: str = TEST_BLIND_SPOT
-    """The camera's blind spot (paper V-A): empty (nothing perceived in the region: it shows the
-    bare surface), black (a dead patch of the sensor) or none."""
+    """The camera's blind spot (paper V-A): road_users (the protocol's: road users in the region
+    are not perceived, the road is), empty (nothing perceived there: the bare surface), black (a
+    dead patch of the sensor) or none."""
     out: str = "outputs/eval/overtake-pta-bc"
     """Folder for episodes.csv and metrics.json."""
 
 
 def evaluate(config: EvaluateConfig) -> dict:
-    if config.blind_spot not in ("none", "empty", "black"):
-        raise ValueError(f"--blind_spot must be none, empty or black, got {config.blind_spot!r}")
+    if config.blind_spot not in ("none", *BLIND_SPOT_MODES):
+        raise ValueError(
+            f"--blind_spot must be none or one of {', '.join(BLIND_SPOT_MODES)}, "
+            f"got {config.blind_spot!r}"
+        )
     if not 0.0 < config.density_low <= config.density_high <= 2.0:
         raise ValueError("need 0 < density_low <= density_high <= 2")
     folder = checkpoint_folder(config.checkpoint)

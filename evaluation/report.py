@@ -144,7 +144,7 @@ def t_interval(values: list[float]) -> tuple[float, float]:
 
 
 def blind_spot_of(test: dict) -> str:
-    """The blind-spot mode a test ran under (none, empty or black)."""
+    """The blind-spot mode a test ran under (none, road_users, empty or black)."""
     return str(test["protocol"].get("blind_spot", "none"))
 
 

@@ -14,7 +14,7 @@ from scenarios.overtake import OvertakeEnv
 
 TEST_SEED_BASE = 1_000_000
 """Evaluation seeds start here; training seeds stay below."""
-TEST_BLIND_SPOT = "empty"
+TEST_BLIND_SPOT = "road_users"
 """The camera's blind spot under the test protocol (see ``scenarios.config.BLIND_SPOT_MODES``)."""
 SEEDS_PER_RUN = 10_000
 """Room for the episodes of one evaluation seed."""

@@ -32,6 +32,7 @@ import draccus
 from pipeline.finetune import METHODS
 from pipeline.protocol import TEST_BLIND_SPOT
 from pipeline.writer import journal_dir
+from scenarios.config import BLIND_SPOT_MODES
 
 PRETRAINED_BY = {"pta-rlhg": "tebc", "pta-rl": "tebc", "pa-rlhg": "bc"}
 """Which behaviour-cloned actor a pretrained method starts from."""
@@ -53,7 +54,7 @@ class Profile:
     test_seeds: int
     """Evaluation seeds per policy."""
     extra_blind_spots: tuple[str, ...] = ()
-    """Blind-spot modes tested besides the protocol's (``empty``), e.g. ``none`` to tell the
+    """Blind-spot modes tested besides the protocol's (``road_users``), e.g. ``none`` to tell the
     blind spot's effect from the lower traffic's; written to ``<run>/test-<mode>/``."""
     scenarios: tuple[str, ...] = ("overtake", "left_turn")
     methods: tuple[str, ...] = tuple(METHODS)
@@ -65,7 +66,7 @@ PROFILES = {
     "paper": Profile(demos=20, bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=3),
     "quick": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
-                     test_seeds=1, extra_blind_spots=("none",)),
+                     test_seeds=1, extra_blind_spots=("none", "empty")),
     "demo": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
                     baselines=("tebc",)),
@@ -147,9 +148,12 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     unknown = set(profile.methods) - set(METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
-    unknown = set(profile.extra_blind_spots) - {"none", "black"}
+    extra_modes = {"none", *BLIND_SPOT_MODES} - {TEST_BLIND_SPOT}
+    unknown = set(profile.extra_blind_spots) - extra_modes
     if unknown:
-        raise ValueError(f"unknown blind-spot modes {sorted(unknown)}; choose from none, black")
+        raise ValueError(
+            f"unknown blind-spot modes {sorted(unknown)}; choose from {sorted(extra_modes)}"
+        )
     unknown = set(profile.baselines) - set(BC_POLICIES)
     if unknown:
         raise ValueError(f"unknown baselines {sorted(unknown)}; choose from {list(BC_POLICIES)}")

@@ -130,7 +130,8 @@ class DrivingScenario(AbstractEnv):
             blind_spot = BLIND_SPOT_MODES[0]
         if blind_spot is not False and blind_spot not in BLIND_SPOT_MODES:
             raise TypeError(
-                f"blind_spot must be False, True (= 'empty') or one of {BLIND_SPOT_MODES}, "
+                f"blind_spot must be False, True (= {BLIND_SPOT_MODES[0]!r}) or one of "
+                f"{BLIND_SPOT_MODES}, "
                 f"got {blind_spot!r}"
             )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -349,14 +350,29 @@ class DrivingScenario(AbstractEnv):
             )
             self._camera_viewer = EnvViewer(self, config=viewer_config)
         self._camera_viewer.observer_vehicle = self.vehicle
-        self._camera_viewer.display()
-        image = self._camera_viewer.get_image()
+        image = self._render_camera()
         if self.blind_spot:
             x0, y0, x1, y1 = self.camera.blind_spot
             h, w = image.shape[:2]
-            fill = self.camera.empty_colour if self.blind_spot == "empty" else (0, 0, 0)
-            image[int(y0 * h) : int(y1 * h), int(x0 * w) : int(x1 * w)] = fill
+            region = (slice(int(y0 * h), int(y1 * h)), slice(int(x0 * w), int(x1 * w)))
+            if self.blind_spot == "road_users":
+                image[region] = self._render_camera(road_users=False)[region]
+            else:
+                image[region] = self.camera.empty_colour if self.blind_spot == "empty" else 0
         return np.ascontiguousarray(image, dtype=np.uint8)
+
+    def _render_camera(self, road_users: bool = True) -> np.ndarray:
+        """One frame of the camera; ``road_users=False`` draws the road with the ego alone."""
+        if road_users:
+            self._camera_viewer.display()
+            return self._camera_viewer.get_image()
+        vehicles, objects = self.road.vehicles, self.road.objects
+        self.road.vehicles, self.road.objects = [self.vehicle], []
+        try:
+            self._camera_viewer.display()
+            return self._camera_viewer.get_image()
+        finally:
+            self.road.vehicles, self.road.objects = vehicles, objects
 
     def close(self) -> None:
         if self._camera_viewer is not None:

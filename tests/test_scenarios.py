@@ -82,7 +82,7 @@ def test_out_of_range_action_is_clipped(env_id):
 
 
 @pytest.mark.parametrize("env_id", IDS)
-@pytest.mark.parametrize("mode", [True, "empty", "black"])
+@pytest.mark.parametrize("mode", ["empty", "black"])
 def test_blind_spot_hides_its_region_and_nothing_else(env_id, mode):
     def frame_after_20_steps(env):
         env.reset(seed=5)
@@ -101,6 +101,39 @@ def test_blind_spot_hides_its_region_and_nothing_else(env_id, mode):
     outside = np.ones(plain.shape[:2], bool)
     outside[region] = False
     np.testing.assert_array_equal(plain[outside], blind[outside])
+
+
+@pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize("mode", [True, "road_users"])
+def test_the_road_users_blind_spot_drops_road_users_and_keeps_the_road(env_id, mode):
+    """The protocol's blind spot: a road user inside the region is not seen, the markings are."""
+    env = gym.make(env_id, blind_spot=mode)
+    base = env.unwrapped
+    assert base.blind_spot == "road_users"
+    camera = base.camera
+    x0, y0, x1, y1 = camera.blind_spot
+    region = (slice(int(y0 * 45), int(y1 * 45)), slice(int(x0 * 80), int(x1 * 80)))
+    env.reset(seed=5)
+    for _ in range(20):  # into the intersection, where the left-turn region shows road
+        env.step(np.array([0.6 if env_id == IDS[1] else 0.0]))
+    other = next(v for v in base.road.vehicles if v is not base.vehicle)
+    # put a car where the region shows: its centre at the region's middle, in world metres
+    centre_px = np.array([(x0 + x1) / 2 * 80, (y0 + y1) / 2 * 45])
+    ego_px = np.array([camera.centering[0] * 80, camera.centering[1] * 45])
+    other.position = base.vehicle.position + (centre_px - ego_px) / camera.scaling
+    other.heading = base.vehicle.heading
+    blind = base.camera_image()
+    base.blind_spot = False
+    plain = base.camera_image()
+    base.road.vehicles = [base.vehicle]
+    base.road.objects = []
+    road_only = base.camera_image()
+    assert (plain[region] != road_only[region]).any(), "the car shows in the region unhidden"
+    np.testing.assert_array_equal(blind[region], road_only[region])
+    assert len(np.unique(road_only[region].reshape(-1, 3), axis=0)) > 1, "markings stay"
+    outside = np.ones(plain.shape[:2], bool)
+    outside[region] = False
+    np.testing.assert_array_equal(blind[outside], plain[outside])
 
 
 @pytest.mark.parametrize("env_id", IDS)
