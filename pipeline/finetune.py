@@ -21,7 +21,7 @@ import json
 import shutil
 import signal
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import draccus
@@ -54,6 +54,13 @@ from policies.td3 import TD3Config, TD3Learner
 from scenarios import ENV_IDS
 
 CHECKPOINT = "pretrained_model"
+FINETUNE_ACTOR_LR = 2e-5
+"""Actor learning rate fine-tuning a pretrained actor. Table I gives 2e-6; with Adam that moves
+the actor about as far in 300 episodes as 50 behaviour-cloning steps, and the surrogate's
+interventions did not fall (README, "Fine-tuning": 2.52 per episode in the probe after 150
+episodes at 2e-6, 1.57 at 2e-5, from TEBC's 2.62)."""
+SCRATCH_ACTOR_LR = 2e-4
+"""Actor learning rate of the from-scratch methods (Table I)."""
 
 
 @dataclass(frozen=True)
@@ -61,7 +68,8 @@ class Method:
     policy: str
     """Actor: pta (Transformer) or cnn."""
     pretrained: bool
-    """Start from a behaviour-cloned actor (``--init``) with the fine-tuning actor lr (2e-6)."""
+    """Start from a behaviour-cloned actor (``--init``) with the fine-tuning actor lr
+    (:data:`FINETUNE_ACTOR_LR`)."""
     guidance: bool
     """A guide may take over (Eq. 13); penalty at onset (Eq. 16); supervised actor term (Eq. 15)."""
     prioritized: bool
@@ -127,14 +135,18 @@ class FinetuneConfig:
     """torch CPU threads."""
     density: float = 1.0
     """Training traffic density."""
-    human_replay: bool = False
-    """Guided methods: preload the dataset's demonstrations into the replay buffer as human
+    human_replay: bool | None = None
+    """Preload the demonstrations (``demonstrations``) into the replay buffer as human
     transitions (I = 1, no penalty), so the supervised term of Eq. 15 and the human priority of
-    the replay act on them too. Not in Algorithm 1 (its buffer starts empty)."""
+    the replay act on them too: the actor keeps imitating its pretraining data while it learns
+    from the interventions. Default: on for the guided methods that start from a pretrained
+    actor (pta-rlhg, pa-rlhg: their demonstrations exist), off otherwise. Not in Algorithm 1 (its
+    buffer starts empty); measured in the README ("Fine-tuning")."""
     actor_warmup: int = 2000
     """Critic-only updates before a pretrained actor is fine-tuned (0 for from-scratch methods)."""
     actor_lr: float | None = None
-    """Actor learning rate (default, Table I: 2e-6 fine-tuning a pretrained actor, else 2e-4)."""
+    """Actor learning rate (default: FINETUNE_ACTOR_LR = 2e-5 for a pretrained actor, Table I's
+    2e-4 from scratch; Table I's fine-tuning value is 2e-6)."""
     td3: TD3Config = field(default_factory=TD3Config)
     """The other TD3 hyperparameters (Table I); ``td3.actor_lr`` is replaced by ``actor_lr``."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
@@ -145,6 +157,13 @@ def unguided_tail(config: FinetuneConfig) -> int:
     if config.unguided_episodes is not None:
         return config.unguided_episodes
     return 100 if config.episodes >= 500 else int(round(0.2 * config.episodes))
+
+
+def replays_humans(config: FinetuneConfig, method: Method) -> bool:
+    """Whether the demonstrations enter the replay as human data (``human_replay``)."""
+    if config.human_replay is not None:
+        return config.human_replay
+    return method.pretrained and method.guidance
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -162,10 +181,10 @@ def build_learner(config: FinetuneConfig, method: Method) -> TD3Learner:
                 f"{config.init} holds a {actor.config.kind} actor; {config.method} needs "
                 f"{method.policy}"
             )
-        lr = 2e-6 if config.actor_lr is None else config.actor_lr
+        lr = FINETUNE_ACTOR_LR if config.actor_lr is None else config.actor_lr
     else:
         actor = make_actor(PolicyConfig(kind=method.policy, scenario=config.scenario))
-        lr = 2e-4 if config.actor_lr is None else config.actor_lr
+        lr = SCRATCH_ACTOR_LR if config.actor_lr is None else config.actor_lr
     warmup = config.actor_warmup if method.pretrained else 0
     td3 = TD3Config(
         **{
@@ -214,6 +233,7 @@ def finetune(config: FinetuneConfig) -> dict:
     if config.scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
     method = METHODS[config.method]
+    config = replace(config, human_replay=method.guidance and replays_humans(config, method))
     check_training_seed(episode_seed(config.seed, 0), config.episodes)
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
@@ -241,8 +261,15 @@ def finetune(config: FinetuneConfig) -> dict:
     else:
         if (out / CHECKPOINT).exists():
             raise FileExistsError(f"{out} holds a run already: pass --resume=true or another --out")
-    if method.demonstrations or (method.guidance and config.human_replay):
-        add_to_buffer(buffer, demonstrations(Path(config.demonstrations or config.dataset)), None)
+    if method.demonstrations or config.human_replay:
+        source = Path(config.demonstrations or config.dataset)
+        if not (source / "meta" / "info.json").exists():
+            raise FileNotFoundError(
+                f"{config.method} preloads its demonstrations into the replay buffer, but "
+                f"{source} is not a LeRobot dataset: give --demonstrations=<dataset>"
+                + ("" if method.demonstrations else " or --human_replay=false")
+            )
+        add_to_buffer(buffer, demonstrations(source), None)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
     env = gym.make(ENV_IDS[config.scenario], density=config.density)

@@ -125,3 +125,47 @@ def test_resume_continues_the_episode_count_after_a_sigkill(setup, tmp_path):
     episodes = [int(r["episode"]) for r in rows(out)]
     assert episodes == list(range(total))
     assert dataset_episodes(dataset) == total
+
+
+@pytest.mark.parametrize("name", ["pta-rlhg", "pa-rlhg"])
+def test_a_pretrained_guided_method_without_its_demonstrations_says_what_to_give(
+    setup, name, tmp_path
+):
+    _, _, inits = setup
+    config = FinetuneConfig(
+        method=name,
+        init=inits[METHODS[name].policy],
+        dataset=str(tmp_path / "fresh"),  # no demonstrations in it, none given
+        out=str(tmp_path / "run"),
+        episodes=2,
+        **SMALL,
+    )
+    with pytest.raises(FileNotFoundError, match="--demonstrations=.*--human_replay=false"):
+        finetune(config)
+    assert not (tmp_path / "fresh").exists(), "nothing written"
+
+
+def test_the_demonstrations_enter_the_replay_of_pretrained_guided_methods_only(setup, tmp_path):
+    _, demos, inits = setup
+    replayed = {}
+    for name in ("pta-rlhg", "hug-rl"):
+        method = METHODS[name]
+        out = tmp_path / name
+        finetune(
+            FinetuneConfig(
+                method=name,
+                init=inits[method.policy] if method.pretrained else None,
+                dataset=str(tmp_path / f"{name}-online"),
+                demonstrations=str(demos),
+                out=str(out),
+                episodes=1,
+                unguided_episodes=0,
+                **{**SMALL, "learning_starts": 100},
+            )
+        )
+        replayed[name] = json.loads((out / "config.json").read_text())["human_replay"]
+        # updates start once the buffer holds 100 transitions: one episode (< 100 steps) alone
+        # does not reach it, the two demonstrations (> 100 frames) with it do
+        assert int(rows(out)[0]["steps"]) < 100
+        assert (int(rows(out)[0]["updates"]) > 0) == replayed[name]
+    assert replayed == {"pta-rlhg": True, "hug-rl": False}

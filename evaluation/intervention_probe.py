@@ -1,0 +1,114 @@
+"""How often the surrogate human takes over from each checkpoint, on the same unseen episodes.
+
+    python -m evaluation.intervention_probe \
+        --checkpoints='[outputs/study-demo/overtake/tebc,outputs/study-demo/overtake/pta-rlhg-s0]' \
+        --episodes=40 --out=outputs/eval/intervention-probe.json
+
+A fine-tuning run counts its interventions on a new episode each time (reset seed
+``1000 * (seed + 1) + k``), so a window's mean mixes the policy's progress with how hard those
+episodes were. The probe drives every checkpoint through one fixed set of episodes (unseen reset
+seeds, training density) under the surrogate, as fine-tuning does (the agent's exploration noise,
+the surrogate's rule, both seeded alike for every checkpoint) but without learning, and counts
+the interventions by reason. Surrogate only: the numbers are a scripted stand-in's, not a
+person's.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import draccus
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from guides import SurrogateConfig, SurrogateHuman
+from pipeline.agent import PolicyAgent
+from pipeline.protocol import checkpoint_folder, evaluation_seeds
+from pipeline.rollout import run_episode
+from policies.checkpoint import load_policy
+from policies.td3 import TD3Config
+from scenarios import ENV_IDS
+
+PROBE_SEED = 90
+"""Evaluation-seed block of the probe's episodes: unseen in training, apart from the tests'."""
+
+
+@dataclass
+class ProbeConfig:
+    checkpoints: list[str] = field(default_factory=list)
+    """Run folders, checkpoint folders or Hub ids; all of one scenario."""
+    episodes: int = 40
+    """Episodes per checkpoint (the same reset seeds for each)."""
+    exploration_noise: float = TD3Config.exploration_noise
+    """Std of the agent's action noise, as while fine-tuning (0: the deterministic policy)."""
+    density: float = 1.0
+    """Traffic density (fine-tuning's)."""
+    surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
+    """The surrogate's intervention rule (fine-tuning's default)."""
+    threads: int = 1
+    """torch CPU threads."""
+    out: str | None = None
+    """JSON file for the results (default: print only)."""
+
+
+def probe(config: ProbeConfig) -> list[dict]:
+    if not config.checkpoints:
+        raise ValueError("give --checkpoints='[path, ...]'")
+    torch.set_num_threads(config.threads)
+    seeds = evaluation_seeds(PROBE_SEED, config.episodes)
+    results = []
+    for path in config.checkpoints:
+        actor = load_policy(checkpoint_folder(path)).eval()
+        scenario = actor.config.scenario
+        env = gym.make(ENV_IDS[scenario], density=config.density)
+        guide = SurrogateHuman(scenario, config.surrogate)
+        agent = PolicyAgent(actor, noise_std=config.exploration_noise, rng=np.random.default_rng(0))
+        totals = {"interventions": 0, "intervened_steps": 0, "steps": 0, "success": 0}
+        reasons: dict[str, int] = {}
+        for k, seed in enumerate(tqdm(seeds, desc=f"probe {Path(path).name}")):
+            _, summary = run_episode(env, guide, k, seed, agent=agent)
+            totals["interventions"] += summary.interventions
+            totals["intervened_steps"] += summary.intervened_steps
+            totals["steps"] += summary.steps
+            totals["success"] += int(summary.success)
+            for reason, count in summary.reasons.items():
+                reasons[reason] = reasons.get(reason, 0) + count
+        env.close()
+        results.append(
+            {
+                "checkpoint": str(path),
+                "scenario": scenario,
+                "guide": "surrogate (a scripted stand-in, not a person)",
+                "episodes": config.episodes,
+                "interventions_per_episode": totals["interventions"] / config.episodes,
+                "intervened_fraction": totals["intervened_steps"] / max(totals["steps"], 1),
+                "guided_success_rate": totals["success"] / config.episodes,
+                "reasons": dict(sorted(reasons.items())),
+                **totals,
+            }
+        )
+    if config.out:
+        out = Path(config.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        payload = {"config": asdict(config), "seeds": [seeds[0], seeds[-1]], "results": results}
+        out.write_text(json.dumps(payload, indent=2) + "\n")
+    return results
+
+
+def main() -> None:
+    config = draccus.parse(config_class=ProbeConfig)
+    for r in probe(config):
+        reasons = ", ".join(f"{k} {v}" for k, v in r["reasons"].items()) or "none"
+        print(
+            f"{r['checkpoint']}: {r['interventions_per_episode']:.2f} interventions per episode "
+            f"({reasons}), {r['intervened_fraction']:.0%} of steps guided, guided success "
+            f"{r['guided_success_rate']:.0%} over {r['episodes']} episodes (guide: {r['guide']})"
+        )
+
+
+if __name__ == "__main__":
+    main()
