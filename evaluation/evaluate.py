@@ -108,8 +108,10 @@ def main() -> None:
         f"{result['policy']} on {result['scenario']}, {pooled['episodes']} test episodes "
         f"({config.seeds} seeds, density {config.density_low}-{config.density_high}, "
         f"blind spot {config.blind_spot}): collision {pooled['collision_rate']:.0%}, success "
-        f"{pooled['success_rate']:.0%}, distance {pooled['distance_mean']:.1f} +- "
-        f"{pooled['distance_std']:.1f} m -> {Path(config.out) / 'metrics.json'}"
+        f"{pooled['success_rate']:.0%}, route-off {pooled['route_off_rate']:.0%}, wrong "
+        f"destination {pooled['wrong_destination_rate']:.0%}, distance "
+        f"{pooled['distance_mean']:.1f} +- {pooled['distance_std']:.1f} m -> "
+        f"{Path(config.out) / 'metrics.json'}"
     )
 
 

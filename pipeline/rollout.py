@@ -26,6 +26,7 @@ class EpisodeSummary:
     success: bool = False
     collision: bool = False
     route_off: bool = False
+    wrong_destination: bool = False
     distance: float = 0.0
     interventions: int = 0
     intervened_steps: int = 0
@@ -93,6 +94,7 @@ def run_episode(
         )
     summary.success, summary.collision = bool(info["is_success"]), bool(info["collision"])
     summary.route_off, summary.distance = bool(info["route_off"]), float(info["distance"])
+    summary.wrong_destination = bool(info["wrong_destination"])
     if log is not None:
         log.write(
             "/episode_outcome",

@@ -21,6 +21,8 @@ def test_evaluation_writes_every_metric_under_the_test_protocol(tmp_path):
     for key in (
         "success_rate",
         "collision_rate",
+        "route_off_rate",
+        "wrong_destination_rate",
         "distance_mean",
         "distance_std",
         "smoothness_mean",
@@ -49,3 +51,25 @@ def test_a_checkpoint_of_another_scenario_is_refused(tmp_path):
                 out=str(tmp_path / "eval"),
             )
         )
+
+
+def test_a_policy_that_never_steers_ends_at_the_wrong_destination(tmp_path):
+    """Overtaking succeeds only in lane 3: holding the lane reaches the line in lane 1."""
+    import torch
+
+    actor = make_actor(PolicyConfig(kind="cnn"))
+    with torch.no_grad():
+        actor.decoder[-1].weight.zero_()
+        actor.decoder[-1].bias.zero_()
+    save_pretrained(actor, tmp_path / "still")
+    result = evaluate(
+        EvaluateConfig(
+            checkpoint=str(tmp_path / "still"), episodes=3, seeds=1, out=str(tmp_path / "eval")
+        )
+    )
+    pooled = result["pooled"]
+    assert pooled["success_rate"] == 0.0
+    assert pooled["wrong_destination_rate"] == 1.0
+    assert pooled["route_off_rate"] == 0.0
+    with (tmp_path / "eval" / "episodes.csv").open() as f:
+        assert all(r["wrong_destination"] == "True" for r in csv.DictReader(f))
