@@ -148,6 +148,10 @@ def blind_spot_of(test: dict) -> str:
     return str(test["protocol"].get("blind_spot", "none"))
 
 
+def _mode_order(mode: str) -> tuple[bool, str]:
+    return (mode != TEST_BLIND_SPOT, mode)
+
+
 def table_ii(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT) -> dict:
     """method -> scenario -> pooled test metrics with 95% intervals across seed units, from the
     tests under one blind-spot mode (default: the protocol's)."""
@@ -404,7 +408,8 @@ def report(config: ReportConfig) -> Path:
         )
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    modes = sorted({blind_spot_of(t) for r in runs for t in r.tests})
+    # the protocol's blind spot first, the stress tests after it
+    modes = sorted({blind_spot_of(t) for r in runs for t in r.tests}, key=_mode_order)
     tables = {mode: table_ii(runs, mode) for mode in modes}
     made = figures(runs, out, config)
     (out / "table_ii.json").write_text(json.dumps(tables, indent=2) + "\n")

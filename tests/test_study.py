@@ -65,7 +65,8 @@ def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study,
     assert collision == pytest.approx(100 * metrics["pooled"]["collision_rate"], abs=0.05)
     assert "| PTA-RLHG | overtake | 0 | 3 | surrogate human (a scripted stand-in" in text
     assert "profile: **quick**" in text
-    assert "### Blind spot: road_users" in text and "### Blind spot: none" in text
+    protocol, stress = text.index("### Blind spot: road_users"), text.index("### Blind spot: none")
+    assert protocol < stress, "the protocol's table comes first"
     for name in ("training-return", "training-distance", "final-episodes", "interventions"):
         figure = tmp_path / "report" / f"overtake-{name}.png"
         assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
