@@ -25,7 +25,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import draccus
-import gymnasium as gym
 import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
@@ -42,7 +41,7 @@ from pipeline.offline_data import (
     transitions_from_frames,
 )
 from pipeline.protocol import check_training_seed, checkpoint_folder
-from pipeline.record import RecordConfig, make_guide, write_card
+from pipeline.record import RecordConfig, make_guide, make_training_env, write_card
 from pipeline.replay import ReplayBuffer
 from pipeline.rollout import run_episode
 from pipeline.writer import SUMMARIES, EpisodeWriter, wait_for_writer
@@ -135,6 +134,9 @@ class FinetuneConfig:
     """torch CPU threads."""
     density: float = 1.0
     """Training traffic density."""
+    rear_vacancy: float = 0.0
+    """Overtaking: chance that each car coming from behind is left out of an episode (the
+    scenario's ``rear_vacancy``; 0, the default, keeps the fixed counts of the study)."""
     human_replay: bool | None = None
     """Preload the demonstrations (``demonstrations``) into the replay buffer as human
     transitions (I = 1, no penalty), so the supervised term of Eq. 15 and the human priority of
@@ -272,7 +274,7 @@ def finetune(config: FinetuneConfig) -> dict:
         add_to_buffer(buffer, demonstrations(source), None)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
-    env = gym.make(ENV_IDS[config.scenario], density=config.density)
+    env = make_training_env(config.scenario, config.density, config.rear_vacancy)
     base = env.unwrapped
     fps = base.config["policy_frequency"]
     guide = (

@@ -48,10 +48,23 @@ class RecordConfig:
     """Episode k of the dataset is reset with seed ``seed + k``."""
     density: float = 1.0
     """Traffic density (fraction of training traffic)."""
+    rear_vacancy: float = 0.0
+    """Overtaking: chance that each car coming from behind is left out of an episode (the
+    scenario's ``rear_vacancy``; 0, the default, keeps the fixed counts of the study)."""
     gamepad_profile: str = "gamepad"
     """Axis mapping of the gamepad guide: gamepad or g29 (Logitech G29 wheel and pedals)."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     """How the surrogate human behaves."""
+
+
+def make_training_env(scenario: str, density: float, rear_vacancy: float = 0.0) -> gym.Env:
+    """The scenario as recording and fine-tuning drive it."""
+    if not 0.0 <= rear_vacancy < 1.0:
+        raise ValueError(f"rear_vacancy must be in [0, 1), got {rear_vacancy}")
+    if rear_vacancy and scenario != "overtake":
+        raise ValueError("rear_vacancy is an overtaking option (its cars coming from behind)")
+    config = {"rear_vacancy": rear_vacancy} if rear_vacancy else None
+    return gym.make(ENV_IDS[scenario], density=density, config=config)
 
 
 def make_guide(config: RecordConfig):
@@ -69,7 +82,7 @@ def record(config: RecordConfig) -> dict:
     if config.scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
     guide = make_guide(config)
-    env = gym.make(ENV_IDS[config.scenario], density=config.density)
+    env = make_training_env(config.scenario, config.density, config.rear_vacancy)
     base = env.unwrapped
     root = Path(config.dataset)
     repo_id = config.repo_id or f"local/{root.name}"

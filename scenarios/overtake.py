@@ -63,7 +63,10 @@ class OvertakeEnv(DrivingScenario):
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
-        config.update({"duration": 15.0})
+        # rear_vacancy: chance that each car coming from behind (the lane-2 and lane-3 windows
+        # behind the ego) is left out of an episode, at any density. 0 (the default) keeps the
+        # fixed counts, with which every training episode has both cars.
+        config.update({"duration": 15.0, "rear_vacancy": 0.0})
         return config
 
     def ego_class(self) -> type:
@@ -88,10 +91,13 @@ class OvertakeEnv(DrivingScenario):
         occupied: dict[int, list[float]] = {1: [x0], 2: [], 3: []}
         self._add_group(1, x0 + rng.uniform(*t.first_group_gap), t.slow_speed, occupied)
         self._add_group(2, x0 + rng.uniform(*t.second_group_gap), t.slow_speed, occupied)
+        vacancy = float(self.config["rear_vacancy"])
         for lane, windows in ((2, t.lane2_windows), (3, t.lane3_windows)):
             chosen = rng.permutation(len(windows))[: self._scaled(len(windows))]
             for index in sorted(chosen):
                 (low, high), speeds = windows[index]
+                if vacancy > 0.0 and high < 0.0 and rng.uniform() < vacancy:
+                    continue  # drawn only when asked: the default episodes stay as they were
                 x = x0 + rng.uniform(low, high)
                 self._add_vehicle(lane, x, rng.uniform(*speeds), occupied, spacing=25.0)
 

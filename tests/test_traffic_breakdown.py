@@ -41,3 +41,22 @@ def test_the_breakdown_splits_a_real_evaluation(tmp_path):
 def test_a_folder_without_an_evaluation_is_refused(tmp_path):
     with pytest.raises(FileNotFoundError, match="episodes.csv"):
         breakdown(BreakdownConfig(run=str(tmp_path)))
+
+
+def test_rear_vacancy_leaves_cars_from_behind_out_of_training_episodes():
+    env = gym.make(ENV_IDS["overtake"], config={"rear_vacancy": 0.5})
+    scenes = []
+    for seed in range(20):
+        env.reset(seed=seed)
+        scenes.append(cars_from_behind(env))
+    assert any(not s["lane 3"] for s in scenes) and any(s["lane 3"] for s in scenes)
+    assert any(not s["lane 2"] for s in scenes)
+
+
+def test_rear_vacancy_is_refused_outside_overtaking_and_outside_0_1():
+    from pipeline.record import make_training_env
+
+    with pytest.raises(ValueError, match="overtaking option"):
+        make_training_env("left_turn", 1.0, rear_vacancy=0.2)
+    with pytest.raises(ValueError, match=r"\[0, 1\)"):
+        make_training_env("overtake", 1.0, rear_vacancy=1.0)
