@@ -38,7 +38,7 @@ def cars_from_behind(env) -> dict[str, bool]:
     for other in base.road.vehicles:
         if other is ego:
             continue
-        lane = base.LANES - other.lane_index[2]
+        lane = base.paper_lane(other)
         if lane in behind and other.position[0] < ego.position[0]:
             behind[lane] = True
     return {"lane 2": behind[2], "lane 3": behind[3]}

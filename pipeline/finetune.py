@@ -56,8 +56,9 @@ CHECKPOINT = "pretrained_model"
 FINETUNE_ACTOR_LR = 2e-5
 """Actor learning rate fine-tuning a pretrained actor. Table I gives 2e-6; with Adam that moves
 the actor about as far in 300 episodes as 50 behaviour-cloning steps, and the surrogate's
-interventions did not fall (README, "Fine-tuning": 2.52 per episode in the probe after 150
-episodes at 2e-6, 1.57 at 2e-5, from TEBC's 2.62)."""
+interventions did not fall (README, "Fine-tuning": with the demonstrations in the replay,
+2.48 per episode in the 120-episode probe after 150 episodes at 2e-6, 1.93 at 2e-5, from
+TEBC's 2.61)."""
 SCRATCH_ACTOR_LR = 2e-4
 """Actor learning rate of the from-scratch methods (Table I)."""
 
@@ -162,10 +163,10 @@ def unguided_tail(config: FinetuneConfig) -> int:
 
 
 def replays_humans(config: FinetuneConfig, method: Method) -> bool:
-    """Whether the demonstrations enter the replay as human data (``human_replay``)."""
-    if config.human_replay is not None:
-        return config.human_replay
-    return method.pretrained and method.guidance
+    """Whether the demonstrations enter the replay as human data (``human_replay``; guided
+    methods only: without guidance there is no supervised term to use them)."""
+    wanted = method.pretrained if config.human_replay is None else config.human_replay
+    return method.guidance and wanted
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -235,7 +236,7 @@ def finetune(config: FinetuneConfig) -> dict:
     if config.scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
     method = METHODS[config.method]
-    config = replace(config, human_replay=method.guidance and replays_humans(config, method))
+    config = replace(config, human_replay=replays_humans(config, method))
     check_training_seed(episode_seed(config.seed, 0), config.episodes)
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
@@ -264,14 +265,15 @@ def finetune(config: FinetuneConfig) -> dict:
         if (out / CHECKPOINT).exists():
             raise FileExistsError(f"{out} holds a run already: pass --resume=true or another --out")
     if method.demonstrations or config.human_replay:
-        source = Path(config.demonstrations or config.dataset)
-        if not (source / "meta" / "info.json").exists():
+        try:
+            preloaded = demonstrations(Path(config.demonstrations or config.dataset))
+        except FileNotFoundError as error:
             raise FileNotFoundError(
-                f"{config.method} preloads its demonstrations into the replay buffer, but "
-                f"{source} is not a LeRobot dataset: give --demonstrations=<dataset>"
+                f"{config.method} preloads its demonstrations into the replay buffer: {error}; "
+                "give --demonstrations=<dataset>"
                 + ("" if method.demonstrations else " or --human_replay=false")
-            )
-        add_to_buffer(buffer, demonstrations(source), None)
+            ) from error
+        add_to_buffer(buffer, preloaded, None)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
     env = make_training_env(config.scenario, config.density, config.rear_vacancy)

@@ -363,11 +363,9 @@ class DrivingScenario(AbstractEnv):
 
     def _render_camera(self, road_users: bool = True) -> np.ndarray:
         """One frame of the camera; ``road_users=False`` draws the road with the ego alone."""
-        if road_users:
-            self._camera_viewer.display()
-            return self._camera_viewer.get_image()
         vehicles, objects = self.road.vehicles, self.road.objects
-        self.road.vehicles, self.road.objects = [self.vehicle], []
+        if not road_users:
+            self.road.vehicles, self.road.objects = [self.vehicle], []
         try:
             self._camera_viewer.display()
             return self._camera_viewer.get_image()

@@ -135,9 +135,10 @@ class OvertakeEnv(DrivingScenario):
         return cls.LANES - paper_lane
 
     # --- geometry and outcome -------------------------------------------------------------------
-    def paper_lane(self) -> int:
-        """The lane the ego is in, numbered as in the paper (1 = start, 3 = destination)."""
-        return self.LANES - self.vehicle.lane_index[2]
+    def paper_lane(self, vehicle=None) -> int:
+        """The lane ``vehicle`` (default: the ego) is in, numbered as in the paper (1 = start,
+        3 = destination)."""
+        return self.LANES - (self.vehicle if vehicle is None else vehicle).lane_index[2]
 
     def _route_progress(self) -> float:
         return float(max(self.vehicle.position[0] - self.traffic.ego_start_x, 0.0))
