@@ -138,6 +138,9 @@ class FinetuneConfig:
     rear_vacancy: float = 0.0
     """Overtaking: chance that each car coming from behind is left out of an episode (the
     scenario's ``rear_vacancy``; 0, the default, keeps the fixed counts of the study)."""
+    density_low: float | None = None
+    """Varied traffic: each episode draws its density uniformly in [density_low, density] from
+    its seed; None, the default, keeps every episode at ``density``."""
     human_replay: bool | None = None
     """Preload the demonstrations (``demonstrations``) into the replay buffer as human
     transitions (I = 1, no penalty), so the supervised term of Eq. 15 and the human priority of
@@ -276,7 +279,9 @@ def finetune(config: FinetuneConfig) -> dict:
         add_to_buffer(buffer, preloaded, None)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
-    env = make_training_env(config.scenario, config.density, config.rear_vacancy)
+    env = make_training_env(
+        config.scenario, config.density, config.rear_vacancy, config.density_low
+    )
     base = env.unwrapped
     fps = base.config["policy_frequency"]
     guide = (

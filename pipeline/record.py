@@ -51,20 +51,30 @@ class RecordConfig:
     rear_vacancy: float = 0.0
     """Overtaking: chance that each car coming from behind is left out of an episode (the
     scenario's ``rear_vacancy``; 0, the default, keeps the fixed counts of the study)."""
+    density_low: float | None = None
+    """Varied traffic: each episode draws its density uniformly in [density_low, density] from
+    its seed (the scenario's ``density_low``); None, the default, keeps every episode at
+    ``density``."""
     gamepad_profile: str = "gamepad"
     """Axis mapping of the gamepad guide: gamepad or g29 (Logitech G29 wheel and pedals)."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     """How the surrogate human behaves."""
 
 
-def make_training_env(scenario: str, density: float, rear_vacancy: float = 0.0) -> gym.Env:
+def make_training_env(
+    scenario: str, density: float, rear_vacancy: float = 0.0, density_low: float | None = None
+) -> gym.Env:
     """The scenario as recording and fine-tuning drive it."""
     if not 0.0 <= rear_vacancy < 1.0:
         raise ValueError(f"rear_vacancy must be in [0, 1), got {rear_vacancy}")
     if rear_vacancy and scenario != "overtake":
         raise ValueError("rear_vacancy is an overtaking option (its cars coming from behind)")
-    config = {"rear_vacancy": rear_vacancy} if rear_vacancy else None
-    return gym.make(ENV_IDS[scenario], density=density, config=config)
+    if density_low is not None and not 0.0 < density_low <= density:
+        raise ValueError(f"density_low must be in (0, density={density}], got {density_low}")
+    config = {"rear_vacancy": rear_vacancy} if rear_vacancy else {}
+    if density_low is not None:
+        config["density_low"] = density_low
+    return gym.make(ENV_IDS[scenario], density=density, config=config or None)
 
 
 def make_guide(config: RecordConfig):
@@ -82,7 +92,9 @@ def record(config: RecordConfig) -> dict:
     if config.scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
     guide = make_guide(config)
-    env = make_training_env(config.scenario, config.density, config.rear_vacancy)
+    env = make_training_env(
+        config.scenario, config.density, config.rear_vacancy, config.density_low
+    )
     base = env.unwrapped
     root = Path(config.dataset)
     repo_id = config.repo_id or f"local/{root.name}"

@@ -139,6 +139,7 @@ class DrivingScenario(AbstractEnv):
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
             )
         self.density = float(density)
+        self.nominal_density = self.density
         self.blind_spot = blind_spot
         self.reward_config = reward or RewardConfig()
         self._camera_viewer: EnvViewer | None = None
@@ -147,6 +148,13 @@ class DrivingScenario(AbstractEnv):
         self._accelerations = (0.0, 0.0)
         self._distance = 0.0
         self._ttc = (NO_CONFLICT_TTC, -1)
+        low = (config or {}).get("density_low")
+        if low is not None and not (
+            isinstance(low, int | float) and 0.0 < float(low) <= self.nominal_density
+        ):
+            raise ValueError(
+                f"density_low must be a number in (0, density={self.nominal_density}], got {low!r}"
+            )
         super().__init__(config=config, render_mode=render_mode)
 
     # --- highway-env hooks --------------------------------------------------------------------
@@ -162,6 +170,10 @@ class DrivingScenario(AbstractEnv):
                 "scaling": cls.camera.scaling * 8,
                 "centering_position": list(cls.camera.centering),
                 "duration": 15.0,
+                # density_low: when set, each reset draws the episode's traffic density
+                # uniformly in [density_low, density] from the episode's seed (varied training
+                # traffic); None, the default, keeps every episode at ``density``.
+                "density_low": None,
             }
         )
         return config
@@ -179,6 +191,9 @@ class DrivingScenario(AbstractEnv):
         self._last_action = 0.0
         self._accelerations = (0.0, 0.0)
         self._distance = 0.0
+        low = self.config["density_low"]
+        if low is not None:  # drawn only when asked: the default episodes stay as they were
+            self.density = float(self.np_random.uniform(low, self.nominal_density))
         self._create_scene()
         self._previous_kinematics = (self.vehicle.speed, self.vehicle.heading)
         self._distance = self._route_progress()

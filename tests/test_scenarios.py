@@ -178,6 +178,34 @@ def test_lower_density_means_fewer_road_users(name):
     assert count(0.5) < count(1.0)
 
 
+@pytest.mark.parametrize("name", ["overtake", "left_turn"])
+def test_density_low_draws_each_episodes_traffic_from_its_seed(name):
+    varied = make(name, config={"density_low": 0.5})
+    drawn = []
+    for seed in range(8):
+        _, info = varied.reset(seed=seed)
+        drawn.append(info["density"])
+        assert 0.5 <= info["density"] <= 1.0
+    assert len(set(drawn)) == 8
+    _, again = varied.reset(seed=3)
+    assert again["density"] == drawn[3]
+    # the default draws nothing: the same scene as an env that never heard of the option
+    plain, default = make(name), make(name, config={"density_low": None})
+    for env in (plain, default):
+        _, info = env.reset(seed=5)
+        assert info["density"] == 1.0
+    positions = [
+        [tuple(v.position) for v in env.unwrapped.road.vehicles] for env in (plain, default)
+    ]
+    assert positions[0] == positions[1]
+
+
+@pytest.mark.parametrize("low", [0.0, 1.5, "0.5"])
+def test_density_low_outside_0_density_is_refused(low):
+    with pytest.raises(ValueError, match="density_low"):
+        make("overtake", config={"density_low": low})
+
+
 def test_timeout_truncates():
     env = make("overtake", config={"duration": 1.0})
     env.reset(seed=0)
