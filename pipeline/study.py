@@ -60,6 +60,19 @@ class Profile:
     methods: tuple[str, ...] = tuple(METHODS)
     baselines: tuple[str, ...] = ("bc", "tebc")
     """Behaviour-cloning policies tested beside the RL methods."""
+    rear_vacancy: float = 0.0
+    """Overtaking's ``--rear_vacancy`` for recording and fine-tuning (0: the fixed traffic)."""
+    density_low: float | None = None
+    """``--density_low`` for recording and fine-tuning (None: every episode at density 1)."""
+
+    def traffic_options(self, scenario: str) -> list[str]:
+        """The training-traffic options of record and finetune for ``scenario``."""
+        options = []
+        if self.rear_vacancy and scenario == "overtake":
+            options.append(f"--rear_vacancy={self.rear_vacancy}")
+        if self.density_low is not None:
+            options.append(f"--density_low={self.density_low}")
+        return options
 
 
 PROFILES = {
@@ -179,6 +192,7 @@ def plan(profile: Profile, root: Path, datasets: Path) -> list[Trial]:
                 f"--episodes={profile.demos}",
                 f"--dataset={demos}",
                 "--seed=0",
+                *profile.traffic_options(scenario),
             ],
             clears=[demos, journal_dir(demos)],  # a partial recording would be appended to
         )
@@ -220,6 +234,7 @@ def plan(profile: Profile, root: Path, datasets: Path) -> list[Trial]:
                     f"--seed={seed}",
                     f"--out={folder}",
                     "--threads=1",
+                    *profile.traffic_options(scenario),
                 ]
                 needs = [record.name]
                 if method in PRETRAINED_BY:

@@ -90,3 +90,21 @@ def test_profiles_and_overrides_are_checked():
 def test_report_without_runs_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no fine-tuning run"):
         report(ReportConfig(runs=str(tmp_path), out=str(tmp_path / "out")))
+
+
+def test_a_profiles_training_traffic_reaches_recording_and_fine_tuning_only():
+    from dataclasses import replace
+
+    traffic = ("--rear_vacancy", "--density_low")
+    _, root, datasets = resolve(StudyConfig(profile="quick"))
+    for trial in plan(PROFILES["quick"], root, datasets):
+        assert not [a for a in trial.command if a.startswith(traffic)], trial.name
+    varied = replace(PROFILES["quick"], rear_vacancy=0.3, density_low=0.5)
+    for trial in plan(varied, root, datasets):
+        options = {a for a in trial.command if a.startswith(traffic)}
+        if trial.command[2] not in ("pipeline.record", "pipeline.finetune"):
+            assert options == set(), trial.name
+        elif trial.name.startswith("overtake"):
+            assert options == {"--rear_vacancy=0.3", "--density_low=0.5"}, trial.name
+        else:  # rear_vacancy is an overtaking option
+            assert options == {"--density_low=0.5"}, trial.name
