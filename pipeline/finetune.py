@@ -125,6 +125,9 @@ class FinetuneConfig:
     """Steps of uniform random actions before a from-scratch actor drives (not for pretrained)."""
     learning_starts: int = 256
     """Transitions in the buffer before updates start."""
+    updates_per_step: int = 1
+    """Gradient updates per environment step, run after each episode (1: one per step, as
+    TD3; more trains the networks harder on the same episodes)."""
     checkpoint_every: int = 25
     """Episodes between checkpoints (one is always written at the end)."""
     resume: bool = False
@@ -238,6 +241,8 @@ def finetune(config: FinetuneConfig) -> dict:
         raise ValueError(f"unknown method {config.method!r}; choose one of {list(METHODS)}")
     if config.scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
+    if config.updates_per_step < 1:
+        raise ValueError(f"--updates_per_step must be at least 1, got {config.updates_per_step}")
     method = METHODS[config.method]
     config = replace(config, human_replay=replays_humans(config, method))
     check_training_seed(episode_seed(config.seed, 0), config.episodes)
@@ -340,7 +345,9 @@ def finetune(config: FinetuneConfig) -> dict:
             )
             add_to_buffer(buffer, data, penalty)
             steps_done += len(frames)
-            losses = _learn(learner, buffer, len(frames), config.learning_starts)
+            losses = _learn(
+                learner, buffer, len(frames) * config.updates_per_step, config.learning_starts
+            )
             learner.decay_lr()
             timing["drive_s"] += t1 - t0
             timing["learn_s"] += time.perf_counter() - t1

@@ -169,3 +169,28 @@ def test_the_demonstrations_enter_the_replay_of_pretrained_guided_methods_only(s
         assert int(rows(out)[0]["steps"]) < 100
         assert (int(rows(out)[0]["updates"]) > 0) == replayed[name]
     assert replayed == {"pta-rlhg": True, "hug-rl": False}
+
+
+def test_updates_per_step_multiplies_the_gradient_updates_per_episode(setup, tmp_path):
+    _, demos, inits = setup
+    counts = {}
+    for k in (1, 3):
+        out = tmp_path / f"utd{k}"
+        finetune(
+            FinetuneConfig(
+                init=inits["pta"],
+                dataset=str(tmp_path / f"utd{k}-online"),
+                demonstrations=str(demos),
+                out=str(out),
+                episodes=1,
+                unguided_episodes=0,
+                updates_per_step=k,
+                **SMALL,
+            )
+        )
+        (row,) = rows(out)
+        counts[k] = (int(row["steps"]), int(row["updates"]))
+    assert counts[1][0] == counts[3][0], "same seed, same episode"
+    assert counts[3][1] == 3 * counts[1][1] == 3 * counts[1][0]
+    with pytest.raises(ValueError, match="updates_per_step"):
+        finetune(FinetuneConfig(init=inits["pta"], out=str(tmp_path / "x"), updates_per_step=0))
