@@ -51,6 +51,7 @@ from policies.cpu import keep_freed_memory
 from policies.networks import TwinCritic, make_actor
 from policies.td3 import TD3Config, TD3Learner
 from scenarios import ENV_IDS
+from scenarios.config import RewardConfig
 
 CHECKPOINT = "pretrained_model"
 FINETUNE_ACTOR_LR = 2e-5
@@ -118,7 +119,7 @@ class FinetuneConfig:
     guide: str = "surrogate"
     """surrogate (scripted stand-in), keyboard or gamepad (a person)."""
     unguided_episodes: int | None = None
-    """Final episodes without guidance (default: 100, or the last 20% of shorter runs)."""
+    """Final episodes without guidance (default: 100, or the last fifth of shorter runs)."""
     penalty: float = 1.0
     """r_penalty of Eq. 16, subtracted on the first step of each intervention."""
     random_steps: int = 500
@@ -144,6 +145,9 @@ class FinetuneConfig:
     density_low: float | None = None
     """Varied traffic: each episode draws its density uniformly in [density_low, density] from
     its seed; None, the default, keeps every episode at ``density``."""
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    """Reward constants of the online episodes (``--reward.wrong_destination=-10``, ...); the
+    preloaded demonstrations keep the rewards they were recorded with."""
     human_replay: bool | None = None
     """Preload the demonstrations (``demonstrations``) into the replay buffer as human
     transitions (I = 1, no penalty), so the supervised term of Eq. 15 and the human priority of
@@ -285,7 +289,7 @@ def finetune(config: FinetuneConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
     env = make_training_env(
-        config.scenario, config.density, config.rear_vacancy, config.density_low
+        config.scenario, config.density, config.rear_vacancy, config.density_low, config.reward
     )
     base = env.unwrapped
     fps = base.config["policy_frequency"]

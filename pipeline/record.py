@@ -28,6 +28,7 @@ from pipeline.mcap_log import McapLog
 from pipeline.rollout import run_episode
 from pipeline.writer import EpisodeWriter
 from scenarios import ENV_IDS
+from scenarios.config import RewardConfig
 
 GUIDES = ("surrogate", "keyboard", "gamepad")
 
@@ -62,7 +63,11 @@ class RecordConfig:
 
 
 def make_training_env(
-    scenario: str, density: float, rear_vacancy: float = 0.0, density_low: float | None = None
+    scenario: str,
+    density: float,
+    rear_vacancy: float = 0.0,
+    density_low: float | None = None,
+    reward: RewardConfig | None = None,
 ) -> gym.Env:
     """The scenario as recording and fine-tuning drive it."""
     if not 0.0 <= rear_vacancy < 1.0:
@@ -74,7 +79,7 @@ def make_training_env(
     config = {"rear_vacancy": rear_vacancy} if rear_vacancy else {}
     if density_low is not None:
         config["density_low"] = density_low
-    return gym.make(ENV_IDS[scenario], density=density, config=config or None)
+    return gym.make(ENV_IDS[scenario], density=density, config=config or None, reward=reward)
 
 
 def make_guide(config: RecordConfig):

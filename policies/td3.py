@@ -52,8 +52,8 @@ class TD3Config:
     """w_I of Eq. 15. The squared error is *summed* over the batch's intervention samples while
     ``-Q`` is averaged, as in the Hug-RL code (``3 * sum``): where there is human data the
     supervised term dominates. Measured (README, "Fine-tuning"): with a batch mean instead
-    (128 times weaker at equal w_I), 60 episodes from TEBC left 0% success at training density;
-    with the sum, 60%."""
+    (128 times weaker at equal w_I), 60 episodes from TEBC left a success rate of 0 at training
+    density; with the sum, 0.6."""
     q_scale: float = 0.0
     """0: the paper's ``-Q`` term. > 0: ``-q_scale * Q / mean|Q|`` (the batch's, detached), TD3+BC's
     normalisation (Fujimoto & Gu 2021, 2.5 there): the supervised term then keeps its weight

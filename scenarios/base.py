@@ -278,7 +278,11 @@ class DrivingScenario(AbstractEnv):
         return {
             "success": r.success if outcome.success else 0.0,
             "collision": r.collision if outcome.collision else 0.0,
-            "route_off": r.route_off if outcome.route_off else 0.0,
+            "route_off": r.route_off
+            if outcome.route_off
+            else r.wrong_destination
+            if outcome.wrong_destination
+            else 0.0,
             "speed": r.speed_weight * float(self.vehicle.speed),
             "comfort": -self._comfort_penalty(),
         }

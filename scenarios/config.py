@@ -19,6 +19,10 @@ class RewardConfig:
     """C2: reward on the step of a collision with a vehicle or pedestrian."""
     route_off: float = -10.0
     """C3: reward on the step the ego leaves the road or its route."""
+    wrong_destination: float = 0.0
+    """Reward on the step the ego reaches the destination line in the wrong lane (overtaking),
+    counted in the ``route_off`` term: the route ends in lane 3. Not a constant of the paper's,
+    which names no reward for it; 0 (the default) leaves it as the missed success alone."""
     speed_weight: float = 0.01
     """w1: ``r_speed = w1 * v`` with v in m/s, every step."""
     steering_comfort_weight: float = 0.2
