@@ -220,8 +220,8 @@ def test_timeout_truncates():
 # --- Overtake: constructed situations --------------------------------------------------------
 
 
-def overtake_alone(seed=0):
-    env = make("overtake")
+def overtake_alone(seed=0, **options):
+    env = make("overtake", **options)
     env.reset(seed=seed)
     base = env.unwrapped
     base.road.vehicles = [base.vehicle]
@@ -282,6 +282,19 @@ def test_overtake_success_only_in_lane_3():
     _, _, terminated, _, info = env.step(np.zeros(1))
     assert terminated and info["wrong_destination"] and not info["is_success"]
     assert info["reward_terms"]["success"] == 0.0
+    assert info["reward_terms"]["route_off"] == 0.0  # the paper's reward names no penalty
+
+
+def test_a_wrong_destination_penalty_lands_in_the_route_off_term():
+    env, base = overtake_alone(reward=RewardConfig(wrong_destination=-7.0))
+    put_ego(base, paper_lane=2, distance=99.0)
+    _, reward, _, _, info = env.step(np.zeros(1))
+    assert info["wrong_destination"] and info["reward_terms"]["route_off"] == -7.0
+    assert reward == pytest.approx(sum(info["reward_terms"].values()))
+    env, base = overtake_alone(reward=RewardConfig(wrong_destination=-7.0))
+    put_ego(base, paper_lane=3, distance=99.0)
+    _, _, _, _, info = env.step(np.zeros(1))
+    assert info["is_success"] and info["reward_terms"]["route_off"] == 0.0
 
 
 def test_overtake_never_steering_cannot_succeed():
