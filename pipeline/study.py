@@ -62,16 +62,17 @@ class Profile:
     """Behaviour-cloning policies tested beside the RL methods."""
     rear_vacancy: float = 0.0
     """Overtaking's ``--rear_vacancy`` for recording and fine-tuning (0: the fixed traffic)."""
-    density_low: float | None = None
-    """``--density_low`` for recording and fine-tuning (None: every episode at density 1)."""
+    finetune_density_low: float | None = None
+    """Fine-tuning's ``--density_low`` (None: every episode at density 1). The demonstrations
+    stay at density 1, the reference of the test's 60-80%."""
 
-    def traffic_options(self, scenario: str) -> list[str]:
-        """The training-traffic options of record and finetune for ``scenario``."""
+    def traffic_options(self, scenario: str, stage: str) -> list[str]:
+        """The training-traffic options of ``stage`` (record or finetune) for ``scenario``."""
         options = []
         if self.rear_vacancy and scenario == "overtake":
             options.append(f"--rear_vacancy={self.rear_vacancy}")
-        if self.density_low is not None:
-            options.append(f"--density_low={self.density_low}")
+        if stage == "finetune" and self.finetune_density_low is not None:
+            options.append(f"--density_low={self.finetune_density_low}")
         return options
 
 
@@ -80,12 +81,13 @@ PROFILES = {
                      test_seeds=3),
     "quick": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=1, extra_blind_spots=("none", "empty")),
-    "demo": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0,), test_episodes=50,
+    "demo": Profile(demos=20, bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
-                    baselines=("tebc",)),
+                    baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5),
 }  # fmt: skip
 """``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
-end-to-end pipeline on Overtake (``make demo``)."""
+end-to-end pipeline on Overtake (``make demo``), on varied training traffic (README,
+"Varied training traffic")."""
 
 
 @dataclass
@@ -192,7 +194,7 @@ def plan(profile: Profile, root: Path, datasets: Path) -> list[Trial]:
                 f"--episodes={profile.demos}",
                 f"--dataset={demos}",
                 "--seed=0",
-                *profile.traffic_options(scenario),
+                *profile.traffic_options(scenario, "record"),
             ],
             clears=[demos, journal_dir(demos)],  # a partial recording would be appended to
         )
@@ -234,7 +236,7 @@ def plan(profile: Profile, root: Path, datasets: Path) -> list[Trial]:
                     f"--seed={seed}",
                     f"--out={folder}",
                     "--threads=1",
-                    *profile.traffic_options(scenario),
+                    *profile.traffic_options(scenario, "finetune"),
                 ]
                 needs = [record.name]
                 if method in PRETRAINED_BY:

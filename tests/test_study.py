@@ -99,12 +99,13 @@ def test_a_profiles_training_traffic_reaches_recording_and_fine_tuning_only():
     _, root, datasets = resolve(StudyConfig(profile="quick"))
     for trial in plan(PROFILES["quick"], root, datasets):
         assert not [a for a in trial.command if a.startswith(traffic)], trial.name
-    varied = replace(PROFILES["quick"], rear_vacancy=0.3, density_low=0.5)
+    varied = replace(PROFILES["quick"], rear_vacancy=0.3, finetune_density_low=0.5)
+    expected = {
+        ("overtake", "pipeline.record"): {"--rear_vacancy=0.3"},
+        ("overtake", "pipeline.finetune"): {"--rear_vacancy=0.3", "--density_low=0.5"},
+        ("left_turn", "pipeline.finetune"): {"--density_low=0.5"},  # an overtaking option
+    }
     for trial in plan(varied, root, datasets):
         options = {a for a in trial.command if a.startswith(traffic)}
-        if trial.command[2] not in ("pipeline.record", "pipeline.finetune"):
-            assert options == set(), trial.name
-        elif trial.name.startswith("overtake"):
-            assert options == {"--rear_vacancy=0.3", "--density_low=0.5"}, trial.name
-        else:  # rear_vacancy is an overtaking option
-            assert options == {"--density_low=0.5"}, trial.name
+        key = (trial.name.split("/")[0], trial.command[2])
+        assert options == expected.get(key, set()), trial.name
