@@ -418,30 +418,33 @@ def _learn(learner: TD3Learner, buffer: ReplayBuffer, updates: int, learning_sta
     return out
 
 
+ROW_COLUMNS = (
+    "episode",
+    "seed",
+    "guided",
+    "return",
+    "shaped_return",
+    "distance",
+    "success",
+    "collision",
+    "steps",
+    "interventions",
+    "intervened_steps",
+    "updates",
+    "critic_loss",
+    "actor_loss",
+    "actor_lr",
+)
+"""The columns of a run's ``episodes.csv``, one row per episode."""
+
+
 def _append_row(path: Path, row: dict) -> None:
-    columns = [
-        "episode",
-        "seed",
-        "guided",
-        "return",
-        "shaped_return",
-        "distance",
-        "success",
-        "collision",
-        "steps",
-        "interventions",
-        "intervened_steps",
-        "updates",
-        "critic_loss",
-        "actor_loss",
-        "actor_lr",
-    ]
     new = not path.exists()
     with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns)
+        writer = csv.DictWriter(f, fieldnames=ROW_COLUMNS)
         if new:
             writer.writeheader()
-        writer.writerow({k: row.get(k, "") for k in columns})
+        writer.writerow({k: row.get(k, "") for k in ROW_COLUMNS})
 
 
 def _save(out: Path, learner: TD3Learner, episodes: int, steps: int, rng) -> None:
@@ -484,15 +487,39 @@ def _resume(config, learner, buffer, penalty, run_id, rng) -> tuple[int, int]:
         steps = int(mask.sum())
     # episodes driven after the checkpoint are in the dataset and the buffer: keep counting
     done = max([state["episodes"], *[e + 1 for e in ours.values()]])
-    rows = out / "episodes.csv"
-    if rows.exists():
-        kept = [
-            line
-            for line in rows.read_text().splitlines()
-            if not line[:1].isdigit() or int(line.split(",")[0]) < done
-        ]
-        rows.write_text("\n".join(kept) + "\n")
+    _repair_rows(out / "episodes.csv", dataset, run_id, done, penalty)
     return done, steps
+
+
+def _repair_rows(path: Path, dataset: Path, run_id: str, done: int, penalty) -> None:
+    """Keep the rows of the first ``done`` episodes, and rebuild those a kill left out (it lands
+    between the dataset write and the row, during the episode's updates) from the dataset."""
+    rows = []
+    if path.exists():
+        with path.open(newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["episode"]) < done]
+    have = {int(r["episode"]) for r in rows}
+    lost = {
+        s["run_episode"]: s
+        for s in _summaries(dataset)
+        if s.get("run") == run_id and s["run_episode"] not in have
+    }
+    if lost:
+        data = load_transitions(dataset)
+        for summary in lost.values():
+            episode = data.select(data.episode_index == summary["index"])
+            shaped = shaped_reward(episode, penalty).sum() if penalty is not None else None
+            rows.append(
+                {
+                    **{k: summary[k] for k in ROW_COLUMNS if k in summary},
+                    "return": summary["reward"],
+                    "guided": summary["guide"] != "none",
+                    "shaped_return": float(summary["reward"] if shaped is None else shaped),
+                }
+            )  # the learner's columns (updates, losses) of a lost row stay empty
+    path.unlink(missing_ok=True)
+    for row in sorted(rows, key=lambda r: int(r["episode"])):
+        _append_row(path, row)
 
 
 def _summaries(dataset: Path) -> list[dict]:

@@ -127,6 +127,33 @@ def test_resume_continues_the_episode_count_after_a_sigkill(setup, tmp_path):
     assert dataset_episodes(dataset) == total
 
 
+def test_resume_rebuilds_the_row_of_an_episode_that_reached_only_the_dataset(setup, tmp_path):
+    _, demos, inits = setup
+    dataset, out = tmp_path / "online", tmp_path / "run"
+    options = dict(
+        init=inits["pta"],
+        dataset=str(dataset),
+        demonstrations=str(demos),
+        out=str(out),
+        unguided_episodes=0,
+        **SMALL,
+    )
+    finetune(FinetuneConfig(episodes=3, **options))
+    written = rows(out)
+    # a kill during the last episode's updates: the dataset has it, episodes.csv does not
+    lines = (out / "episodes.csv").read_text().splitlines()
+    (out / "episodes.csv").write_text("\n".join(lines[:-1]) + "\n")
+    finetune(FinetuneConfig(episodes=4, resume=True, **options))
+    after = rows(out)
+    assert [int(r["episode"]) for r in after] == [0, 1, 2, 3]
+    rebuilt, original = after[2], written[2]
+    for key in ("seed", "guided", "success", "collision", "steps", "interventions"):
+        assert rebuilt[key] == original[key], key
+    for key in ("return", "shaped_return", "distance"):
+        assert float(rebuilt[key]) == pytest.approx(float(original[key]), abs=1e-4), key
+    assert rebuilt["updates"] == ""  # the learner's columns of a rebuilt row are unknown
+
+
 @pytest.mark.parametrize("name", ["pta-rlhg", "pa-rlhg"])
 def test_a_pretrained_guided_method_without_its_demonstrations_says_what_to_give(
     setup, name, tmp_path
