@@ -478,45 +478,41 @@ def _resume(config, learner, buffer, penalty, run_id, rng) -> tuple[int, int]:
     rng.bit_generator.state = state["rng"]
     dataset = Path(config.dataset)
     wait_for_writer(dataset)
-    ours = _run_episodes(dataset, run_id)
+    ours = [s for s in _summaries(dataset) if s.get("run") == run_id]  # what this run appended
     steps = int(state["steps"])
+    data = load_transitions(dataset) if ours else None
     if ours:
-        data = load_transitions(dataset)
-        mask = np.isin(data.episode_index, sorted(ours))
+        mask = np.isin(data.episode_index, sorted(s["index"] for s in ours))
         add_to_buffer(buffer, data.select(mask), penalty)
         steps = int(mask.sum())
     # episodes driven after the checkpoint are in the dataset and the buffer: keep counting
-    done = max([state["episodes"], *[e + 1 for e in ours.values()]])
-    _repair_rows(out / "episodes.csv", dataset, run_id, done, penalty)
+    done = max([state["episodes"], *[s["run_episode"] + 1 for s in ours]])
+    _repair_rows(out / "episodes.csv", ours, data, done, penalty)
     return done, steps
 
 
-def _repair_rows(path: Path, dataset: Path, run_id: str, done: int, penalty) -> None:
-    """Keep the rows of the first ``done`` episodes, and rebuild those a kill left out (it lands
-    between the dataset write and the row, during the episode's updates) from the dataset."""
+def _repair_rows(path: Path, ours: list[dict], data, done: int, penalty) -> None:
+    """Keep the rows of the first ``done`` episodes, and rebuild from the dataset (``ours``:
+    this run's episode summaries, ``data``: the dataset's transitions) those a kill left out:
+    it lands between the dataset write and the row, during the episode's updates."""
     rows = []
     if path.exists():
         with path.open(newline="") as f:
             rows = [r for r in csv.DictReader(f) if int(r["episode"]) < done]
     have = {int(r["episode"]) for r in rows}
-    lost = {
-        s["run_episode"]: s
-        for s in _summaries(dataset)
-        if s.get("run") == run_id and s["run_episode"] not in have
-    }
-    if lost:
-        data = load_transitions(dataset)
-        for summary in lost.values():
-            episode = data.select(data.episode_index == summary["index"])
-            shaped = shaped_reward(episode, penalty).sum() if penalty is not None else None
-            rows.append(
-                {
-                    **{k: summary[k] for k in ROW_COLUMNS if k in summary},
-                    "return": summary["reward"],
-                    "guided": summary["guide"] != "none",
-                    "shaped_return": float(summary["reward"] if shaped is None else shaped),
-                }
-            )  # the learner's columns (updates, losses) of a lost row stay empty
+    for summary in ours:
+        if summary["run_episode"] in have:
+            continue
+        episode = data.select(data.episode_index == summary["index"])
+        shaped = shaped_reward(episode, penalty).sum() if penalty is not None else None
+        rows.append(
+            {
+                **{k: summary[k] for k in ROW_COLUMNS if k in summary},
+                "return": summary["reward"],
+                "guided": summary["guide"] != "none",
+                "shaped_return": float(summary["reward"] if shaped is None else shaped),
+            }
+        )  # the learner's columns (updates, losses) of a lost row stay empty
     path.unlink(missing_ok=True)
     for row in sorted(rows, key=lambda r: int(r["episode"])):
         _append_row(path, row)
@@ -527,11 +523,6 @@ def _summaries(dataset: Path) -> list[dict]:
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
-def _run_episodes(dataset: Path, run_id: str) -> dict[int, int]:
-    """Dataset episode index -> run episode, for the episodes this run appended."""
-    return {r["index"]: r["run_episode"] for r in _summaries(dataset) if r.get("run") == run_id}
 
 
 def demonstrations(dataset: Path) -> Transitions:

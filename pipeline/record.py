@@ -74,8 +74,6 @@ def make_training_env(
         raise ValueError(f"rear_vacancy must be in [0, 1), got {rear_vacancy}")
     if rear_vacancy and scenario != "overtake":
         raise ValueError("rear_vacancy is an overtaking option (its cars coming from behind)")
-    if density_low is not None and not 0.0 < density_low <= density:
-        raise ValueError(f"density_low must be in (0, density={density}], got {density_low}")
     config = {"rear_vacancy": rear_vacancy} if rear_vacancy else {}
     if density_low is not None:
         config["density_low"] = density_low
