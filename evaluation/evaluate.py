@@ -20,7 +20,12 @@ import draccus
 import numpy as np
 
 from pipeline.policy_eval import evaluate_policy, metrics
-from pipeline.protocol import TEST_BLIND_SPOT, checkpoint_folder, evaluation_seeds
+from pipeline.protocol import (
+    TEST_BLIND_SPOT,
+    checkpoint_folder,
+    evaluation_densities,
+    evaluation_seeds,
+)
 from policies.checkpoint import load_policy
 from scenarios.config import BLIND_SPOT_MODES
 
@@ -60,14 +65,14 @@ def evaluate(config: EvaluateConfig) -> dict:
     scenario = actor.config.scenario
     rows, per_seed = [], []
     for seed in range(config.seeds):
-        densities = np.random.default_rng(seed).uniform(
-            config.density_low, config.density_high, size=config.episodes
+        densities = evaluation_densities(
+            seed, config.episodes, config.density_low, config.density_high
         )
         seed_rows = evaluate_policy(
             actor,
             scenario,
             evaluation_seeds(seed, config.episodes),
-            densities=list(densities),
+            densities=densities,
             blind_spot=False if config.blind_spot == "none" else config.blind_spot,
         )
         rows += [{"evaluation_seed": seed, **row} for row in seed_rows]

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from scenarios.left_turn import LeftTurnEnv
 from scenarios.overtake import OvertakeEnv
 
@@ -28,6 +30,11 @@ def evaluation_seeds(seed: int, episodes: int) -> list[int]:
     if not 0 <= episodes <= SEEDS_PER_RUN:
         raise ValueError(f"episodes must be in [0, {SEEDS_PER_RUN}], got {episodes}")
     return [TEST_SEED_BASE + seed * SEEDS_PER_RUN + k for k in range(episodes)]
+
+
+def evaluation_densities(seed: int, episodes: int, low: float, high: float) -> list[float]:
+    """The traffic density of each episode of evaluation seed ``seed``, uniform in [low, high]."""
+    return [float(d) for d in np.random.default_rng(seed).uniform(low, high, size=episodes)]
 
 
 def check_training_seed(seed: int, episodes: int) -> None:

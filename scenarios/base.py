@@ -380,6 +380,23 @@ class DrivingScenario(AbstractEnv):
                 image[region] = self.camera.empty_colour if self.blind_spot == "empty" else 0
         return np.ascontiguousarray(image, dtype=np.uint8)
 
+    def camera_shows(self, road_user) -> bool:
+        """Whether the camera frame shows any part of ``road_user``: its footprint reaches into
+        the image and, with the blind spot on, not only into the blind-spot region."""
+        camera = self.camera
+        size = np.array([camera.width, camera.height], dtype=float)
+        centre = np.array(camera.centering) * size  # the camera follows the ego, unrotated
+        corners = (road_user.polygon()[:4] - self.vehicle.position) * camera.scaling + centre
+        low, high = np.maximum(corners.min(axis=0), 0.0), np.minimum(corners.max(axis=0), size)
+        if (low >= high).any():
+            return False
+        if not self.blind_spot:
+            return True
+        x0, y0, x1, y1 = camera.blind_spot
+        hidden_low = np.array([int(x0 * camera.width), int(y0 * camera.height)])
+        hidden_high = np.array([int(x1 * camera.width), int(y1 * camera.height)])
+        return bool((low < hidden_low).any() or (high > hidden_high).any())
+
     def _render_camera(self, road_users: bool = True) -> np.ndarray:
         """One frame of the camera; ``road_users=False`` draws the road with the ego alone."""
         vehicles, objects = self.road.vehicles, self.road.objects

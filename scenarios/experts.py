@@ -47,7 +47,15 @@ class OvertakeExpert:
     ``front_margin + front_headway * closing speed`` and the gap to its follower
     ``rear_margin + rear_headway * the follower's closing speed``. A change that becomes unsafe
     before the ego has crossed half-way is abandoned.
+
+    ``perception`` says which vehicles the gaps are judged from: ``full``, every vehicle (the
+    simulator's true state: the demonstrator and the surrogate human); ``camera``, only those the
+    ego's camera frame shows at this step (``DrivingScenario.camera_shows``, blind spot included:
+    what a policy on the current frames can know); ``camera_memory``, those plus every vehicle
+    seen earlier in the episode, placed where it would be now at its last seen velocity.
     """
+
+    PERCEPTIONS = ("full", "camera", "camera_memory")
 
     def __init__(
         self,
@@ -55,15 +63,38 @@ class OvertakeExpert:
         front_headway: float = 1.5,
         rear_margin: float = 5.0,
         rear_headway: float = 1.5,
+        perception: str = "full",
     ) -> None:
+        if perception not in self.PERCEPTIONS:
+            raise ValueError(f"perception must be one of {self.PERCEPTIONS}, got {perception!r}")
         self.front_margin = front_margin
         self.front_headway = front_headway
         self.rear_margin = rear_margin
         self.rear_headway = rear_headway
+        self.perception = perception
         self.target_lane: int | None = None
+        self._seen: dict[int, tuple] = {}  # id -> (time, position, velocity, speed, length)
 
     def reset(self) -> None:
         self.target_lane = None
+        self._seen = {}
+
+    def _known_vehicles(self, env) -> list[tuple[np.ndarray, float, float]]:
+        """(position, speed, length) of every vehicle the expert knows of (``perception``)."""
+        others = [v for v in env.road.vehicles if v is not env.vehicle]
+        if self.perception != "full":
+            others = [v for v in others if env.camera_shows(v)]
+        known = [(v.position, v.speed, v.LENGTH) for v in others]
+        if self.perception != "camera_memory":
+            return known
+        for v in others:
+            velocity = v.speed * np.array([np.cos(v.heading), np.sin(v.heading)])
+            self._seen[id(v)] = (env.time, v.position.copy(), velocity, v.speed, v.LENGTH)
+        shown = {id(v) for v in others}
+        for key, (time, position, velocity, speed, length) in self._seen.items():
+            if key not in shown:
+                known.append((position + velocity * (env.time - time), speed, length))
+        return known
 
     def _lane(self, env, paper_lane: int):
         return env.road.network.get_lane(("0", "1", env.LANES - paper_lane))
@@ -72,19 +103,17 @@ class OvertakeExpert:
         ego = env.vehicle
         lane = self._lane(env, paper_lane)
         s_ego = lane.local_coordinates(ego.position)[0]
-        for other in env.road.vehicles:
-            if other is ego:
-                continue
-            s, lat = lane.local_coordinates(other.position)
+        for position, speed, length in self._known_vehicles(env):
+            s, lat = lane.local_coordinates(position)
             if abs(lat) > lane.width_at(s) / 2 + 0.5:
                 continue
-            gap = abs(s - s_ego) - (other.LENGTH + ego.LENGTH) / 2
+            gap = abs(s - s_ego) - (length + ego.LENGTH) / 2
             if s >= s_ego:
-                closing = max(ego.speed - other.speed, 0.0)
+                closing = max(ego.speed - speed, 0.0)
                 if gap < self.front_margin + self.front_headway * closing:
                     return False
             else:
-                closing = max(other.speed - ego.speed, 0.0)
+                closing = max(speed - ego.speed, 0.0)
                 if gap < self.rear_margin + self.rear_headway * closing:
                     return False
         return True

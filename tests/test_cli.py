@@ -18,6 +18,7 @@ CONFIGS = [
     ("evaluation.learner_bench", "LearnerBenchConfig"),
     ("evaluation.intervention_probe", "ProbeConfig"),
     ("evaluation.traffic_breakdown", "BreakdownConfig"),
+    ("evaluation.perception_bound", "PerceptionBoundConfig"),
     ("scenarios.drive", "DriveConfig"),
 ]
 
