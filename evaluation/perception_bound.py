@@ -47,6 +47,8 @@ class PerceptionBoundConfig:
     """The camera's blind spot: road_users (the protocol's), empty, black or none."""
     perceptions: list[str] = field(default_factory=lambda: list(OvertakeExpert.PERCEPTIONS))
     """Which perceptions to drive with (``OvertakeExpert.PERCEPTIONS``)."""
+    lane_change_heading: float = 0.12
+    """The expert's heading cap while it changes lanes [rad] (its default: 0.12)."""
     out: str = "outputs/eval/perception-bound"
     """Folder for metrics.json and episodes.csv."""
 
@@ -97,7 +99,10 @@ def perception_bound(config: PerceptionBoundConfig) -> dict:
             key = round(density, 6)
             if key not in envs:
                 envs[key] = gym.make(ENV_IDS["overtake"], density=key, blind_spot=blind_spot)
-            agent = _ExpertAgent(OvertakeExpert(perception=perception), envs[key].unwrapped)
+            expert = OvertakeExpert(
+                perception=perception, lane_change_heading=config.lane_change_heading
+            )
+            agent = _ExpertAgent(expert, envs[key].unwrapped)
             frames, summary = run_episode(envs[key], None, k, reset_seed, agent=agent)
             drove.append(
                 {
@@ -125,7 +130,7 @@ def perception_bound(config: PerceptionBoundConfig) -> dict:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    result = {"driver": "scripted expert", "protocol": asdict(config), "by_perception": results}
+    result = {"driver": "scripted expert", "settings": asdict(config), "by_perception": results}
     (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
 

@@ -23,7 +23,9 @@ def _unwrap(env) -> DrivingScenario:
     return base
 
 
-def lane_keeping_steering(vehicle, lane, max_steering: float, tau_lateral=1.0, tau_heading=0.45):
+def lane_keeping_steering(
+    vehicle, lane, max_steering: float, tau_lateral=1.0, tau_heading=0.45, max_heading=0.12
+):
     """Steering command in [-1, 1] that brings ``vehicle`` onto the centre line of ``lane``.
 
     A cascade like highway-env's ``steering_control``: lateral error -> heading reference ->
@@ -33,7 +35,7 @@ def lane_keeping_steering(vehicle, lane, max_steering: float, tau_lateral=1.0, t
     speed = max(vehicle.speed, 1.0)
     lane_heading = lane.heading_at(longitudinal + speed * 0.3)
     heading_command = np.arcsin(np.clip(-lateral / tau_lateral / speed, -1, 1))
-    heading_ref = lane_heading + np.clip(heading_command, -0.12, 0.12)
+    heading_ref = lane_heading + np.clip(heading_command, -max_heading, max_heading)
     yaw_rate = wrap_to_pi(heading_ref - vehicle.heading) / tau_heading
     slip = np.arcsin(np.clip(vehicle.LENGTH / 2 / speed * yaw_rate, -1, 1))
     steering = np.arctan(2 * np.tan(slip))
@@ -53,6 +55,8 @@ class OvertakeExpert:
     ego's camera frame shows at this step (``DrivingScenario.camera_shows``, blind spot included:
     what a policy on the current frames can know); ``camera_memory``, those plus every vehicle
     seen earlier in the episode, placed where it would be now at its last seen velocity.
+    ``lane_change_heading`` caps the heading relative to the lane while it moves across [rad]:
+    how briskly it changes lanes (0.12 rad at ~10 m/s: about 3.5 s for one lane).
     """
 
     PERCEPTIONS = ("full", "camera", "camera_memory")
@@ -64,6 +68,7 @@ class OvertakeExpert:
         rear_margin: float = 5.0,
         rear_headway: float = 1.5,
         perception: str = "full",
+        lane_change_heading: float = 0.12,
     ) -> None:
         if perception not in self.PERCEPTIONS:
             raise ValueError(f"perception must be one of {self.PERCEPTIONS}, got {perception!r}")
@@ -72,6 +77,7 @@ class OvertakeExpert:
         self.rear_margin = rear_margin
         self.rear_headway = rear_headway
         self.perception = perception
+        self.lane_change_heading = lane_change_heading
         self.target_lane: int | None = None
         self._seen: dict[int, tuple] = {}  # id -> (time, position, velocity, speed, length)
 
@@ -134,7 +140,9 @@ class OvertakeExpert:
                 if abs(lateral) < 1.0:
                     self.target_lane = current
         lane = self._lane(env, self.target_lane)
-        steering = lane_keeping_steering(ego, lane, ego.MAX_STEERING)
+        steering = lane_keeping_steering(
+            ego, lane, ego.MAX_STEERING, max_heading=self.lane_change_heading
+        )
         return np.array([steering], dtype=np.float32)
 
 

@@ -110,3 +110,17 @@ def test_perception_bound_drives_the_protocols_episodes_for_each_perception(tmp_
         ]
         assert drove == protocol, "the probe drives make evaluate's test episodes"
     assert json.loads((tmp_path / "metrics.json").read_text())["driver"] == "scripted expert"
+
+
+def test_a_brisker_lane_change_reaches_the_next_lane_sooner():
+    def steps_to_lane_2(heading):
+        env = gym.make(ENV_IDS["overtake"])
+        env.reset(seed=0)
+        expert = OvertakeExpert(lane_change_heading=heading)
+        for step in range(75):
+            env.step(expert(env))
+            if env.unwrapped.paper_lane() == 2:
+                return step
+        raise AssertionError("the expert never reached lane 2")
+
+    assert steps_to_lane_2(0.2) < steps_to_lane_2(0.12)
