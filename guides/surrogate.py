@@ -42,6 +42,9 @@ class SurrogateConfig:
     """Willingness to take over is ``fatigue ** episode`` (1.0: never tires)."""
     seed: int = 0
     """Seed of the noise and fatigue draws."""
+    lane_change_heading: float = 0.12
+    """Overtaking: the expert's heading cap while it changes lanes [rad]
+    (``OvertakeExpert.lane_change_heading``; larger = brisker)."""
 
 
 class SurrogateHuman:
@@ -52,7 +55,8 @@ class SurrogateHuman:
 
     def __init__(self, scenario: str, config: SurrogateConfig | None = None) -> None:
         self.config = config or SurrogateConfig()
-        self.expert = make_expert(scenario)
+        options = {"lane_change_heading": self.config.lane_change_heading}
+        self.expert = make_expert(scenario, **(options if scenario == "overtake" else {}))
         self.rng = np.random.default_rng(self.config.seed)
         self.reset(0)
 

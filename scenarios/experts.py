@@ -375,9 +375,10 @@ class LeftTurnExpert:
         return np.array([first[index]], dtype=np.float32)
 
 
-def make_expert(scenario: str):
-    """The scripted expert of a scenario, by short name (``overtake`` or ``left_turn``)."""
+def make_expert(scenario: str, **options):
+    """The scripted expert of a scenario, by short name (``overtake`` or ``left_turn``), with
+    its constructor's ``options``."""
     experts = {"overtake": OvertakeExpert, "left_turn": LeftTurnExpert}
     if scenario not in experts:
         raise ValueError(f"no expert for scenario {scenario!r}; choose one of {sorted(experts)}")
-    return experts[scenario]()
+    return experts[scenario](**options)
