@@ -30,6 +30,7 @@ def lane_keeping_steering(
 
     A cascade like highway-env's ``steering_control``: lateral error -> heading reference ->
     yaw-rate -> steering angle, with gains softened for a 5 Hz controller and a smooth ride.
+    ``max_heading`` caps the heading reference relative to the lane [rad]: how fast it crosses.
     """
     longitudinal, lateral = lane.local_coordinates(vehicle.position)
     speed = max(vehicle.speed, 1.0)
