@@ -34,6 +34,22 @@ from scenarios.experts import OvertakeExpert
 
 
 @dataclass
+class ExpertSettings:
+    """``OvertakeExpert``'s constructor options; the defaults are the demonstrator's."""
+
+    front_margin: float = 6.0
+    """Gap to the next lane's leader: at least this [m] ..."""
+    front_headway: float = 1.5
+    """... plus this [s] x the closing speed."""
+    rear_margin: float = 5.0
+    """Gap to the next lane's follower: at least this [m] ..."""
+    rear_headway: float = 1.5
+    """... plus this [s] x the follower's closing speed."""
+    lane_change_heading: float = 0.12
+    """Heading cap while it changes lanes [rad]."""
+
+
+@dataclass
 class PerceptionBoundConfig:
     episodes: int = 50
     """Test episodes per evaluation seed (the protocol's 50)."""
@@ -47,8 +63,8 @@ class PerceptionBoundConfig:
     """The camera's blind spot: road_users (the protocol's), empty, black or none."""
     perceptions: list[str] = field(default_factory=lambda: list(OvertakeExpert.PERCEPTIONS))
     """Which perceptions to drive with (``OvertakeExpert.PERCEPTIONS``)."""
-    lane_change_heading: float = 0.12
-    """The expert's heading cap while it changes lanes [rad] (its default: 0.12)."""
+    expert: ExpertSettings = field(default_factory=lambda: ExpertSettings())
+    """The expert's gap acceptance and lane-change briskness (``--expert.rear_margin=3``, ...)."""
     out: str = "outputs/eval/perception-bound"
     """Folder for metrics.json and episodes.csv."""
 
@@ -99,9 +115,7 @@ def perception_bound(config: PerceptionBoundConfig) -> dict:
             key = round(density, 6)
             if key not in envs:
                 envs[key] = gym.make(ENV_IDS["overtake"], density=key, blind_spot=blind_spot)
-            expert = OvertakeExpert(
-                perception=perception, lane_change_heading=config.lane_change_heading
-            )
+            expert = OvertakeExpert(perception=perception, **asdict(config.expert))
             agent = _ExpertAgent(expert, envs[key].unwrapped)
             frames, summary = run_episode(envs[key], None, k, reset_seed, agent=agent)
             drove.append(

@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from evaluation.perception_bound import PerceptionBoundConfig, perception_bound
+from evaluation.perception_bound import ExpertSettings, PerceptionBoundConfig, perception_bound
 from pipeline.protocol import evaluation_densities, evaluation_seeds
 from scenarios import ENV_IDS
 from scenarios.experts import OvertakeExpert
@@ -124,3 +124,9 @@ def test_a_brisker_lane_change_reaches_the_next_lane_sooner():
         raise AssertionError("the expert never reached lane 2")
 
     assert steps_to_lane_2(0.2) < steps_to_lane_2(0.12)
+
+
+def test_the_probes_expert_settings_default_to_the_demonstrators():
+    demonstrator = OvertakeExpert()
+    for name, value in vars(ExpertSettings()).items():
+        assert getattr(demonstrator, name) == value, name
