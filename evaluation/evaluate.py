@@ -25,9 +25,9 @@ from pipeline.protocol import (
     checkpoint_folder,
     evaluation_densities,
     evaluation_seeds,
+    protocol_blind_spot,
 )
 from policies.checkpoint import load_policy
-from scenarios.config import BLIND_SPOT_MODES
 
 
 @dataclass
@@ -53,13 +53,7 @@ class EvaluateConfig:
 
 
 def evaluate(config: EvaluateConfig) -> dict:
-    if config.blind_spot not in ("none", *BLIND_SPOT_MODES):
-        raise ValueError(
-            f"--blind_spot must be none or one of {', '.join(BLIND_SPOT_MODES)}, "
-            f"got {config.blind_spot!r}"
-        )
-    if not 0.0 < config.density_low <= config.density_high <= 2.0:
-        raise ValueError("need 0 < density_low <= density_high <= 2")
+    blind_spot = protocol_blind_spot(config.blind_spot, config.density_low, config.density_high)
     folder = checkpoint_folder(config.checkpoint)
     actor = load_policy(folder, scenario=config.scenario)
     scenario = actor.config.scenario
@@ -73,7 +67,7 @@ def evaluate(config: EvaluateConfig) -> dict:
             scenario,
             evaluation_seeds(seed, config.episodes),
             densities=densities,
-            blind_spot=False if config.blind_spot == "none" else config.blind_spot,
+            blind_spot=blind_spot,
         )
         rows += [{"evaluation_seed": seed, **row} for row in seed_rows]
         per_seed.append({"evaluation_seed": seed, **metrics(seed_rows)})
@@ -95,14 +89,18 @@ def evaluate(config: EvaluateConfig) -> dict:
         "across_seeds": across,
         "per_seed": per_seed,
     }
-    out = Path(config.out)
+    write_results(Path(config.out), rows, result)
+    return result
+
+
+def write_results(out: Path, rows: list[dict], result: dict) -> None:
+    """``episodes.csv`` (one row per episode) and ``metrics.json`` into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     with (out / "episodes.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
-    return result
 
 
 def main() -> None:

@@ -14,22 +14,19 @@ reach, a reference for what learning from that camera can be expected to give. W
 
 from __future__ import annotations
 
-import csv
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import draccus
-import gymnasium as gym
-import numpy as np
-from tqdm import tqdm
 
-from pipeline.policy_eval import SMOOTHNESS_FIELD, metrics
-from pipeline.protocol import TEST_BLIND_SPOT, evaluation_densities, evaluation_seeds
-from pipeline.rollout import run_episode
-from scenarios import ENV_IDS
-from scenarios.base import STATE_FIELDS
-from scenarios.config import BLIND_SPOT_MODES
+from evaluation.evaluate import write_results
+from pipeline.policy_eval import drive_unguided, metrics
+from pipeline.protocol import (
+    TEST_BLIND_SPOT,
+    evaluation_densities,
+    evaluation_seeds,
+    protocol_blind_spot,
+)
 from scenarios.experts import OvertakeExpert
 
 
@@ -63,7 +60,7 @@ class PerceptionBoundConfig:
     """The camera's blind spot: road_users (the protocol's), empty, black or none."""
     perceptions: list[str] = field(default_factory=lambda: list(OvertakeExpert.PERCEPTIONS))
     """Which perceptions to drive with (``OvertakeExpert.PERCEPTIONS``)."""
-    expert: ExpertSettings = field(default_factory=lambda: ExpertSettings())
+    expert: ExpertSettings = field(default_factory=ExpertSettings)
     """The expert's gap acceptance and lane-change briskness (``--expert.rear_margin=3``, ...)."""
     out: str = "outputs/eval/perception-bound"
     """Folder for metrics.json and episodes.csv."""
@@ -83,69 +80,37 @@ class _ExpertAgent:
 
 
 def perception_bound(config: PerceptionBoundConfig) -> dict:
-    if config.blind_spot not in ("none", *BLIND_SPOT_MODES):
-        raise ValueError(
-            f"--blind_spot must be none or one of {', '.join(BLIND_SPOT_MODES)}, "
-            f"got {config.blind_spot!r}"
-        )
+    blind_spot = protocol_blind_spot(config.blind_spot, config.density_low, config.density_high)
     unknown = set(config.perceptions) - set(OvertakeExpert.PERCEPTIONS)
     if unknown or not config.perceptions:
         raise ValueError(
             f"--perceptions must name some of {list(OvertakeExpert.PERCEPTIONS)}, "
             f"got {config.perceptions}"
         )
-    episodes = [
-        (seed, reset_seed, density)
-        for seed in range(config.seeds)
-        for reset_seed, density in zip(
-            evaluation_seeds(seed, config.episodes),
-            evaluation_densities(seed, config.episodes, config.density_low, config.density_high),
-            strict=True,
-        )
-    ]
-    blind_spot = False if config.blind_spot == "none" else config.blind_spot
-    lateral = STATE_FIELDS.index(SMOOTHNESS_FIELD["overtake"])
     rows, results = [], {}
     for perception in config.perceptions:
-        envs: dict[float, gym.Env] = {}
-        drove = []
-        for k, (seed, reset_seed, density) in enumerate(
-            tqdm(episodes, desc=f"expert, perception {perception}")
-        ):
-            key = round(density, 6)
-            if key not in envs:
-                envs[key] = gym.make(ENV_IDS["overtake"], density=key, blind_spot=blind_spot)
+
+        def expert_agent(env, perception=perception):
             expert = OvertakeExpert(perception=perception, **asdict(config.expert))
-            agent = _ExpertAgent(expert, envs[key].unwrapped)
-            frames, summary = run_episode(envs[key], None, k, reset_seed, agent=agent)
-            drove.append(
-                {
-                    "perception": perception,
-                    "evaluation_seed": seed,
-                    "seed": reset_seed,
-                    "density": key,
-                    "success": summary.success,
-                    "collision": summary.collision,
-                    "route_off": summary.route_off,
-                    "wrong_destination": summary.wrong_destination,
-                    "distance": summary.distance,
-                    "return": summary.reward,
-                    "steps": summary.steps,
-                    "smoothness": float(np.mean([abs(f.state[lateral]) for f in frames])),
-                }
+            return _ExpertAgent(expert, env.unwrapped)
+
+        drove = []
+        for seed in range(config.seeds):
+            seed_rows = drive_unguided(
+                expert_agent,
+                "overtake",
+                evaluation_seeds(seed, config.episodes),
+                evaluation_densities(
+                    seed, config.episodes, config.density_low, config.density_high
+                ),
+                blind_spot,
+                desc=f"expert, perception {perception}, evaluation seed {seed}",
             )
-        for env in envs.values():
-            env.close()
+            drove += [{"perception": perception, "evaluation_seed": seed, **r} for r in seed_rows]
         rows += drove
         results[perception] = metrics(drove)
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    with (out / "episodes.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
     result = {"driver": "scripted expert", "settings": asdict(config), "by_perception": results}
-    (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_results(Path(config.out), rows, result)
     return result
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import statistics
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -26,21 +27,37 @@ def evaluate_policy(
     blind_spot: bool | str = False,
     progress: bool = True,
 ) -> list[dict]:
-    """One row per episode: outcome, survival distance, return and smoothness."""
+    """One row per episode of ``actor``: outcome, survival distance, return and smoothness."""
+    agent = PolicyAgent(actor.eval())
+    return drive_unguided(lambda env: agent, scenario, seeds, densities, blind_spot, progress)
+
+
+def drive_unguided(
+    make_agent: Callable[[gym.Env], Callable[[dict], np.ndarray]],
+    scenario: str,
+    seeds: list[int],
+    densities: list[float] | None = None,
+    blind_spot: bool | str = False,
+    progress: bool = True,
+    desc: str | None = None,
+) -> list[dict]:
+    """One row per episode driven by ``make_agent(env)`` without guidance (a policy, or a
+    scripted driver that reads the environment): outcome, distance, return and smoothness."""
     densities = densities or [1.0] * len(seeds)
     if len(densities) != len(seeds):
         raise ValueError("one density per seed")
     field = STATE_FIELDS.index(SMOOTHNESS_FIELD[scenario])
-    agent = PolicyAgent(actor.eval())
     rows, envs = [], {}
     bar = tqdm(
-        list(zip(seeds, densities, strict=True)), desc=f"evaluate {scenario}", disable=not progress
+        list(zip(seeds, densities, strict=True)),
+        desc=desc or f"evaluate {scenario}",
+        disable=not progress,
     )
     for k, (seed, density) in enumerate(bar):
         key = round(float(density), 6)
         if key not in envs:
             envs[key] = gym.make(ENV_IDS[scenario], density=key, blind_spot=blind_spot)
-        frames, summary = run_episode(envs[key], None, k, seed, agent=agent)
+        frames, summary = run_episode(envs[key], None, k, seed, agent=make_agent(envs[key]))
         rows.append(
             {
                 "seed": seed,

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scenarios.config import BLIND_SPOT_MODES
 from scenarios.left_turn import LeftTurnEnv
 from scenarios.overtake import OvertakeEnv
 
@@ -35,6 +36,18 @@ def evaluation_seeds(seed: int, episodes: int) -> list[int]:
 def evaluation_densities(seed: int, episodes: int, low: float, high: float) -> list[float]:
     """The traffic density of each episode of evaluation seed ``seed``, uniform in [low, high]."""
     return [float(d) for d in np.random.default_rng(seed).uniform(low, high, size=episodes)]
+
+
+def protocol_blind_spot(blind_spot: str, density_low: float, density_high: float) -> bool | str:
+    """Check a test's ``--blind_spot`` and density range; the scenarios' ``blind_spot``
+    argument for it (``none`` = False)."""
+    if blind_spot not in ("none", *BLIND_SPOT_MODES):
+        raise ValueError(
+            f"--blind_spot must be none or one of {', '.join(BLIND_SPOT_MODES)}, got {blind_spot!r}"
+        )
+    if not 0.0 < density_low <= density_high <= 2.0:
+        raise ValueError("need 0 < density_low <= density_high <= 2")
+    return False if blind_spot == "none" else blind_spot
 
 
 def check_training_seed(seed: int, episodes: int) -> None:

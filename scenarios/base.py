@@ -371,9 +371,8 @@ class DrivingScenario(AbstractEnv):
         self._camera_viewer.observer_vehicle = self.vehicle
         image = self._render_camera()
         if self.blind_spot:
-            x0, y0, x1, y1 = self.camera.blind_spot
-            h, w = image.shape[:2]
-            region = (slice(int(y0 * h), int(y1 * h)), slice(int(x0 * w), int(x1 * w)))
+            x0, y0, x1, y1 = self._blind_spot_pixels()
+            region = (slice(y0, y1), slice(x0, x1))
             if self.blind_spot == "road_users":
                 image[region] = self._render_camera(road_users=False)[region]
             else:
@@ -392,10 +391,14 @@ class DrivingScenario(AbstractEnv):
             return False
         if not self.blind_spot:
             return True
-        x0, y0, x1, y1 = camera.blind_spot
-        hidden_low = np.array([int(x0 * camera.width), int(y0 * camera.height)])
-        hidden_high = np.array([int(x1 * camera.width), int(y1 * camera.height)])
-        return bool((low < hidden_low).any() or (high > hidden_high).any())
+        x0, y0, x1, y1 = self._blind_spot_pixels()
+        return bool((low < (x0, y0)).any() or (high > (x1, y1)).any())
+
+    def _blind_spot_pixels(self) -> tuple[int, int, int, int]:
+        """The blind-spot region in pixels: (x0, y0, x1, y1), x1 and y1 exclusive."""
+        x0, y0, x1, y1 = self.camera.blind_spot
+        w, h = self.camera.width, self.camera.height
+        return int(x0 * w), int(y0 * h), int(x1 * w), int(y1 * h)
 
     def _render_camera(self, road_users: bool = True) -> np.ndarray:
         """One frame of the camera; ``road_users=False`` draws the road with the ego alone."""

@@ -130,3 +130,10 @@ def test_the_probes_expert_settings_default_to_the_demonstrators():
     demonstrator = OvertakeExpert()
     for name, value in vars(ExpertSettings()).items():
         assert getattr(demonstrator, name) == value, name
+
+
+def test_the_probe_checks_its_protocol_like_evaluate():
+    with pytest.raises(ValueError, match="--blind_spot must be"):
+        perception_bound(PerceptionBoundConfig(blind_spot="grey", episodes=1, seeds=1))
+    with pytest.raises(ValueError, match="density_low <= density_high"):
+        perception_bound(PerceptionBoundConfig(density_low=0.9, density_high=0.6, episodes=1))
