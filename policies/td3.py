@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from policies.augment import random_shift
 from policies.networks import Actor, TwinCritic, to_pixels
 
 
@@ -64,7 +65,10 @@ class TD3Config:
     exploration_noise: float = 0.1
     """Std of the Gaussian noise the caller adds to actions while collecting (``act``)."""
     seed: int = 0
-    """Seed of the learner's own generator for the target policy noise."""
+    """Seed of the learner's own generators: target policy noise and augmentation."""
+    shift: int = 0
+    """Random translation of each update's states and next states by up to this many pixels,
+    drawn independently (DrQ, Kostrikov et al. 2020); 0: none, the paper's. Not in the paper."""
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.policy_delay < 1:
@@ -117,6 +121,7 @@ class TD3Learner:
         )
         self.device = next(actor.parameters()).device
         self.generator = torch.Generator(device=self.device).manual_seed(self.config.seed)
+        self.augment_generator = torch.Generator().manual_seed(self.config.seed + 1)
         self.updates = 0
         self.td_errors = np.zeros(0, dtype=np.float32)
 
@@ -139,6 +144,9 @@ class TD3Learner:
         size = batch["state"].shape[0]
         # Each state is converted once and shared by the networks that read it.
         pixels, next_pixels = to_pixels(batch["state"]), to_pixels(batch["next_state"])
+        if self.config.shift > 0:
+            pixels = random_shift(pixels, self.config.shift, self.augment_generator)
+            next_pixels = random_shift(next_pixels, self.config.shift, self.augment_generator)
         action = batch["action"].float().reshape(size, -1)
         reward, done = per_sample(batch, "reward", size), per_sample(batch, "done", size)
         is_intervention = per_sample(batch, "is_intervention", size)

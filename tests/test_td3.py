@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from policies import PolicyConfig, TD3Config, TD3Learner, TwinCritic, make_actor
+from policies.augment import random_shift
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -190,3 +191,26 @@ def test_actor_warmup_holds_the_actor_while_targets_follow():
     )
     learner.update(batch)
     assert learner.update(batch)["actor_updated"] == 1.0
+
+
+def test_random_shift_translates_each_sample_within_the_pad():
+    pixels = torch.zeros(64, 2, 45, 80)
+    pixels[:, :, 20, 40] = 1.0
+    shifted = random_shift(pixels, 4, torch.Generator().manual_seed(0))
+    assert shifted.shape == pixels.shape
+    for sample in shifted:
+        rows, cols = torch.nonzero(sample[0], as_tuple=True)
+        assert len(rows) == 1 and abs(rows.item() - 20) <= 4 and abs(cols.item() - 40) <= 4
+        assert torch.equal(sample[0], sample[1])  # both frames of a stack move together
+    assert len({tuple(torch.nonzero(s[0])[0].tolist()) for s in shifted}) > 10
+
+
+def test_shift_augments_what_the_critic_sees_and_stays_reproducible():
+    batch = make_batch(size=8)
+    plain = make_learner(seed=1)
+    plain.update(batch)
+    shifted = [make_learner(seed=1, shift=4) for _ in range(2)]
+    for learner in shifted:
+        learner.update(batch)
+    assert np.array_equal(shifted[0].td_errors, shifted[1].td_errors)
+    assert not np.allclose(plain.td_errors, shifted[0].td_errors)
