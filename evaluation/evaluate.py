@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import draccus
@@ -28,6 +28,7 @@ from pipeline.protocol import (
     protocol_blind_spot,
 )
 from policies.checkpoint import load_policy
+from policies.ensemble import EnsembleActor
 
 
 @dataclass
@@ -50,12 +51,19 @@ class EvaluateConfig:
     dead patch of the sensor) or none."""
     out: str = "outputs/eval/overtake-pta-bc"
     """Folder for episodes.csv and metrics.json."""
+    ensemble: list[str] = field(default_factory=list)
+    """Further checkpoints (``--ensemble='[a,b]'``) that drive with ``checkpoint`` as one
+    policy (``ensemble_reduce`` of their actions). Not in the paper; measured in the README
+    ("Evaluation")."""
+    ensemble_reduce: str = "mean"
+    """How an ensemble combines its members' actions: mean or median."""
 
 
 def evaluate(config: EvaluateConfig) -> dict:
     blind_spot = protocol_blind_spot(config.blind_spot, config.density_low, config.density_high)
-    folder = checkpoint_folder(config.checkpoint)
-    actor = load_policy(folder, scenario=config.scenario)
+    folders = [checkpoint_folder(c) for c in [config.checkpoint, *config.ensemble]]
+    actors = [load_policy(folder, scenario=config.scenario) for folder in folders]
+    actor = actors[0] if len(actors) == 1 else EnsembleActor(actors, config.ensemble_reduce)
     scenario = actor.config.scenario
     rows, per_seed = [], []
     for seed in range(config.seeds):
@@ -82,7 +90,9 @@ def evaluate(config: EvaluateConfig) -> dict:
     result = {
         "checkpoint": str(config.checkpoint),
         "scenario": scenario,
-        "policy": actor.config.kind,
+        "policy": actor.config.kind if len(actors) == 1 else actor.kind,
+        "ensemble": [str(c) for c in config.ensemble],
+        "ensemble_reduce": config.ensemble_reduce if config.ensemble else None,
         "guidance": "none",
         "protocol": asdict(config),
         "pooled": metrics(rows),

@@ -73,3 +73,70 @@ def test_a_policy_that_never_steers_ends_at_the_wrong_destination(tmp_path):
     assert pooled["route_off_rate"] == 0.0
     with (tmp_path / "eval" / "episodes.csv").open() as f:
         assert all(r["wrong_destination"] == "True" for r in csv.DictReader(f))
+
+
+def test_an_ensemble_of_one_policy_twice_drives_as_that_policy(tmp_path):
+    save_pretrained(make_actor(PolicyConfig(kind="pta")), tmp_path / "run")
+    single = evaluate(
+        EvaluateConfig(
+            checkpoint=str(tmp_path / "run"), episodes=2, seeds=1, out=str(tmp_path / "a")
+        )
+    )
+    twice = evaluate(
+        EvaluateConfig(
+            checkpoint=str(tmp_path / "run"),
+            ensemble=[str(tmp_path / "run")],
+            episodes=2,
+            seeds=1,
+            out=str(tmp_path / "b"),
+        )
+    )
+    assert twice["policy"] == "mean of pta+pta" and single["policy"] == "pta"
+    assert twice["pooled"] == single["pooled"]
+    assert (tmp_path / "a" / "episodes.csv").read_text() == (
+        tmp_path / "b" / "episodes.csv"
+    ).read_text()
+
+
+def test_an_ensemble_across_scenarios_is_refused(tmp_path):
+    save_pretrained(make_actor(PolicyConfig(kind="cnn")), tmp_path / "overtake")
+    save_pretrained(make_actor(PolicyConfig(kind="cnn", scenario="left_turn")), tmp_path / "turn")
+    with pytest.raises(ValueError, match="cannot average a left_turn actor"):
+        evaluate(
+            EvaluateConfig(
+                checkpoint=str(tmp_path / "overtake"),
+                ensemble=[str(tmp_path / "turn")],
+                episodes=1,
+                seeds=1,
+                out=str(tmp_path / "eval"),
+            )
+        )
+
+
+def test_a_median_ensemble_follows_the_majority(tmp_path):
+    """Two members hold the lane, one steers hard left: the median holds the lane, the mean not."""
+    import torch
+
+    for name, bias in (("still", 0.0), ("left", -5.0)):
+        actor = make_actor(PolicyConfig(kind="cnn"))
+        with torch.no_grad():
+            actor.decoder[-1].weight.zero_()
+            actor.decoder[-1].bias.fill_(bias)
+        save_pretrained(actor, tmp_path / name)
+
+    def run(reduce: str, out: str) -> dict:
+        return evaluate(
+            EvaluateConfig(
+                checkpoint=str(tmp_path / "still"),
+                ensemble=[str(tmp_path / "still"), str(tmp_path / "left")],
+                ensemble_reduce=reduce,
+                episodes=2,
+                seeds=1,
+                out=str(tmp_path / out),
+            )
+        )
+
+    median = run("median", "median")
+    assert median["policy"] == "median of cnn+cnn+cnn"
+    assert median["pooled"]["wrong_destination_rate"] == 1.0  # drove as "still" does
+    assert run("mean", "mean")["pooled"]["wrong_destination_rate"] < 1.0
