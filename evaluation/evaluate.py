@@ -113,6 +113,15 @@ def write_results(out: Path, rows: list[dict], result: dict) -> None:
     (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
 
 
+def read_episodes(folder: str | Path) -> list[dict]:
+    """The rows of an evaluation folder's ``episodes.csv``, as strings."""
+    path = Path(folder) / "episodes.csv"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing: give an evaluation folder (make evaluate)")
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
 def main() -> None:
     config = draccus.parse(config_class=EvaluateConfig)
     result = evaluate(config)

@@ -11,13 +11,14 @@ training, not a different test, would remove.
 
 from __future__ import annotations
 
-import csv
 import json
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
+
+from evaluation.evaluate import read_episodes
 
 OUTCOMES = ("success", "collision", "route_off", "wrong_destination")
 
@@ -31,15 +32,11 @@ class OverlapConfig:
 
 
 def read_outcomes(run: str) -> dict[tuple[int, float], str]:
-    """(reset seed, density) -> success, collision, route_off or wrong_destination."""
-    path = Path(run) / "episodes.csv"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} is missing: give evaluation folders (make evaluate)")
+    """(reset seed, density) -> success, collision, route_off, wrong_destination (or other)."""
     outcomes = {}
-    with path.open() as f:
-        for row in csv.DictReader(f):
-            key = (int(row["seed"]), round(float(row["density"]), 6))
-            outcomes[key] = next((name for name in OUTCOMES if row.get(name) == "True"), "other")
+    for row in read_episodes(run):
+        key = (int(row["seed"]), round(float(row["density"]), 6))
+        outcomes[key] = next((name for name in OUTCOMES if row.get(name) == "True"), "other")
     return outcomes
 
 

@@ -10,7 +10,6 @@ one, and this table shows what a policy does then.
 
 from __future__ import annotations
 
-import csv
 import json
 from collections import defaultdict
 from dataclasses import dataclass
@@ -19,6 +18,7 @@ from pathlib import Path
 import draccus
 import gymnasium as gym
 
+from evaluation.evaluate import read_episodes
 from scenarios import ENV_IDS
 
 OUTCOMES = ("success", "collision", "route_off", "wrong_destination")
@@ -45,11 +45,8 @@ def cars_from_behind(env) -> dict[str, bool]:
 
 
 def breakdown(config: BreakdownConfig) -> list[dict]:
+    rows = read_episodes(config.run)
     path = Path(config.run) / "episodes.csv"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} is missing: give an evaluation folder (make evaluate)")
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
     if "wrong_destination" not in rows[0]:
         raise ValueError(f"{path} predates the wrong_destination column: evaluate again")
     envs: dict[float, gym.Env] = {}
