@@ -19,8 +19,7 @@ from pathlib import Path
 import draccus
 
 from evaluation.evaluate import read_episodes
-
-OUTCOMES = ("success", "collision", "route_off", "wrong_destination")
+from pipeline.policy_eval import OUTCOMES
 
 
 @dataclass

@@ -19,9 +19,8 @@ import draccus
 import gymnasium as gym
 
 from evaluation.evaluate import read_episodes
+from pipeline.policy_eval import OUTCOMES
 from scenarios import ENV_IDS
-
-OUTCOMES = ("success", "collision", "route_off", "wrong_destination")
 
 
 @dataclass

@@ -15,6 +15,9 @@ from pipeline.rollout import run_episode
 from scenarios import ENV_IDS
 from scenarios.base import STATE_FIELDS
 
+OUTCOMES = ("success", "collision", "route_off", "wrong_destination")
+"""The outcome columns of an evaluation row; at most one is true per episode."""
+
 SMOOTHNESS_FIELD = {"overtake": "lateral_acceleration", "left_turn": "longitudinal_acceleration"}
 """The acceleration whose mean absolute value measures smoothness (the paper's last figure)."""
 
