@@ -24,13 +24,13 @@ $(STAMP): pyproject.toml
 ## The main job: the quick end-to-end pipeline on Overtake (record demonstrations with the
 ## surrogate human, pretrain PTA, fine-tune with PTA-RLHG, test protocol, report), on a local Ray.
 demo: install
-	$(PY) -m pipeline.study --profile=demo
+	$(PY) -m evaluation.study --profile=demo
 
 ## The whole study as a resumable Ray sweep (RAY_ADDRESS=... for a cluster):
 ## make reproduce PROFILE=quick|paper
 PROFILE ?= quick
 reproduce: install
-	$(PY) -m pipeline.study --profile=$(PROFILE)
+	$(PY) -m evaluation.study --profile=$(PROFILE)
 
 ## Table II and the paper's figures from the runs under RUNS:
 ## make report RUNS=outputs/study-quick OUT=reports/study-quick
@@ -66,17 +66,24 @@ OUT ?= outputs/$(SCENARIO)/$(POLICY)-bc
 pretrain: install
 	$(PY) -m pipeline.pretrain --dataset=$(DATASET) --policy=$(POLICY) --out=$(OUT) --steps=$(STEPS) --seed=$(SEED)
 
-## Online fine-tuning; every episode is appended to DATASET. RESUME=1 continues the run in OUT:
-## make finetune SCENARIO=overtake METHOD=pta-rlhg INIT=outputs/overtake/pta-bc EPISODES=500 SEED=0 OUT=outputs/overtake/pta-rlhg-s0
+## Online fine-tuning. DEMOS: the demonstrations the method preloads (read only); the run's
+## episodes go to a dataset of its own (DATASET, default datasets/<scenario>-<method>-s<seed>;
+## a dataset holding demonstrations is refused unless APPEND_TO_DEMOS=1). RESUME=1 continues:
+## make finetune SCENARIO=overtake METHOD=pta-rlhg INIT=outputs/overtake/pta-bc DEMOS=datasets/overtake-demos EPISODES=500 SEED=0
 METHOD ?= pta-rlhg
 INIT ?=
 RESUME ?= 0
+DEMOS ?= datasets/$(SCENARIO)-demos
+APPEND_TO_DEMOS ?= 0
+DEVICE ?= auto
 FT_EPISODES ?= $(if $(filter command line,$(origin EPISODES)),$(EPISODES),500)
+FT_GUIDE = $(if $(filter g29,$(GUIDE)),--guide=gamepad --gamepad_profile=g29,--guide=$(GUIDE))
 finetune: install
 	$(PY) -m pipeline.finetune --scenario=$(SCENARIO) --method=$(METHOD) $(if $(INIT),--init=$(INIT)) \
-		--dataset=$(DATASET) --episodes=$(FT_EPISODES) --seed=$(SEED) --guide=$(GUIDE) \
+		$(if $(filter command line,$(origin DATASET)),--dataset=$(DATASET)) --demonstrations=$(DEMOS) \
+		--episodes=$(FT_EPISODES) --seed=$(SEED) $(FT_GUIDE) --device=$(DEVICE) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/$(SCENARIO)/$(METHOD)-s$(SEED)) \
-		$(if $(filter 1 true yes,$(RESUME)),--resume=true)
+		$(if $(filter 1 true yes,$(RESUME)),--resume=true) $(if $(filter 1 true yes,$(APPEND_TO_DEMOS)),--append_to_demos=true)
 
 ## The paper's test protocol (no guidance, density 0.6-0.8, blind spot, disjoint seeds):
 ## make evaluate CHECKPOINT=outputs/overtake/pta-bc EPISODES=50 SEEDS=3 OUT=outputs/eval/overtake-pta-bc

@@ -19,6 +19,7 @@ from pathlib import Path
 import draccus
 
 from evaluation.evaluate import read_episodes
+from pipeline.cli import one_line_errors
 from pipeline.policy_eval import OUTCOMES
 
 
@@ -69,6 +70,7 @@ def overlap(config: OverlapConfig) -> dict:
     }
 
 
+@one_line_errors
 def main() -> None:
     config = draccus.parse(config_class=OverlapConfig)
     result = overlap(config)

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from guides import SurrogateConfig, SurrogateHuman
 from pipeline.agent import PolicyAgent
+from pipeline.cli import one_line_errors
 from pipeline.protocol import checkpoint_folder, evaluation_seeds
 from pipeline.rollout import run_episode
 from policies.checkpoint import load_policy
@@ -99,6 +100,7 @@ def probe(config: ProbeConfig) -> list[dict]:
     return results
 
 
+@one_line_errors
 def main() -> None:
     config = draccus.parse(config_class=ProbeConfig)
     for r in probe(config):

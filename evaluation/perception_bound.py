@@ -5,8 +5,7 @@
 The scripted expert drives the test protocol's episodes (the reset seeds, densities and blind
 spot of ``make evaluate``, no guidance) once per perception: ``full`` knows every vehicle (the
 demonstrator); ``camera`` judges its gaps from the vehicles the ego's camera frame shows at that
-step, as a policy on the current frames must; ``camera_memory`` adds every vehicle seen earlier
-in the episode, extrapolated at its last seen velocity (a driver that remembers). The expert is
+step, as a policy on the current frames must. The expert is
 not a learned policy: the ``camera`` row is what good decisions on the frame's information
 reach, a reference for what learning from that camera can be expected to give. Writes
 ``metrics.json`` and ``episodes.csv`` to ``--out``.
@@ -20,6 +19,7 @@ from pathlib import Path
 import draccus
 
 from evaluation.evaluate import write_results
+from pipeline.cli import one_line_errors
 from pipeline.policy_eval import drive_unguided, metrics
 from pipeline.protocol import (
     TEST_BLIND_SPOT,
@@ -42,8 +42,6 @@ class ExpertSettings:
     """Gap to the next lane's follower: at least this [m] ..."""
     rear_headway: float = 1.5
     """... plus this [s] x the follower's closing speed."""
-    lane_change_heading: float = 0.12
-    """Heading cap while it changes lanes [rad]."""
 
 
 @dataclass
@@ -61,7 +59,7 @@ class PerceptionBoundConfig:
     perceptions: list[str] = field(default_factory=lambda: list(OvertakeExpert.PERCEPTIONS))
     """Which perceptions to drive with (``OvertakeExpert.PERCEPTIONS``)."""
     expert: ExpertSettings = field(default_factory=ExpertSettings)
-    """The expert's gap acceptance and lane-change briskness (``--expert.rear_margin=3``, ...)."""
+    """The expert's gap acceptance (``--expert.rear_margin=3``, ...)."""
     out: str = "outputs/eval/perception-bound"
     """Folder for metrics.json and episodes.csv."""
 
@@ -128,6 +126,7 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+@one_line_errors
 def main() -> None:
     config = draccus.parse(PerceptionBoundConfig)
     result = perception_bound(config)

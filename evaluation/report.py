@@ -33,6 +33,8 @@ from pipeline.protocol import TEST_BLIND_SPOT
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from pipeline.cli import one_line_errors
+
 METHOD_ORDER = ("td3", "rlfd", "hug-rl", "bc", "tebc", "pa-rlhg", "pta-rl", "pta-rlhg")
 """Table II's row order."""
 METHOD_NAMES = {
@@ -480,6 +482,7 @@ def report(config: ReportConfig) -> Path:
     return path
 
 
+@one_line_errors
 def main() -> None:
     config = draccus.parse(config_class=ReportConfig)
     path = report(config)

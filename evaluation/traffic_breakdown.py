@@ -19,6 +19,7 @@ import draccus
 import gymnasium as gym
 
 from evaluation.evaluate import read_episodes
+from pipeline.cli import one_line_errors
 from pipeline.policy_eval import OUTCOMES
 from scenarios import ENV_IDS
 
@@ -69,6 +70,7 @@ def breakdown(config: BreakdownConfig) -> list[dict]:
     return table
 
 
+@one_line_errors
 def main() -> None:
     config = draccus.parse(config_class=BreakdownConfig)
     table = breakdown(config)

@@ -42,9 +42,6 @@ class SurrogateConfig:
     """Willingness to take over is ``fatigue ** episode`` (1.0: never tires)."""
     seed: int = 0
     """Seed of the noise and fatigue draws."""
-    lane_change_heading: float = 0.12
-    """Overtaking: the expert's heading cap while it changes lanes [rad]
-    (``OvertakeExpert.lane_change_heading``; larger = brisker)."""
 
 
 class SurrogateHuman:
@@ -55,8 +52,7 @@ class SurrogateHuman:
 
     def __init__(self, scenario: str, config: SurrogateConfig | None = None) -> None:
         self.config = config or SurrogateConfig()
-        options = {"lane_change_heading": self.config.lane_change_heading}
-        self.expert = make_expert(scenario, **(options if scenario == "overtake" else {}))
+        self.expert = make_expert(scenario)
         self.rng = np.random.default_rng(self.config.seed)
         self.reset(0)
 
@@ -67,6 +63,9 @@ class SurrogateHuman:
         self._pending: tuple[int, str] | None = None  # (steps until control, reason)
         self._held = 0
         self._in_control_reason: str | None = None
+
+    def notice(self, text: str) -> None:
+        pass
 
     def _danger(self, env, expert_action: np.ndarray) -> bool:
         state = env.unwrapped.ego_state()

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from pipeline.faults import kill_point
 from scenarios.base import STATE_FIELDS
 
 META_FILES = ("info.json", "stats.json", "tasks.parquet")
@@ -221,6 +222,7 @@ def append_episodes(
         for frame in frames:
             dataset.add_frame(frame.as_lerobot(task))
         dataset.save_episode()
+        kill_point("dataset_append")
     dataset.finalize()
     _backup_meta(root)
 

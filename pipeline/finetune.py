@@ -32,22 +32,27 @@ from tqdm import tqdm
 
 from guides import SurrogateConfig
 from pipeline.agent import PolicyAgent
-from pipeline.dataset import features_for
+from pipeline.cli import one_line_errors
+from pipeline.dataset import features_for, total_episodes
+from pipeline.faults import kill_point
 from pipeline.mcap_log import McapLog
 from pipeline.offline_data import (
     Transitions,
+    demonstrations,
+    episode_summaries,
     load_transitions,
     shaped_reward,
     transitions_from_frames,
 )
 from pipeline.protocol import check_training_seed, checkpoint_folder
-from pipeline.record import RecordConfig, make_guide, make_training_env, write_card
 from pipeline.replay import ReplayBuffer
 from pipeline.rollout import run_episode
-from pipeline.writer import SUMMARIES, EpisodeWriter, wait_for_writer
+from pipeline.session import make_guide, make_training_env, write_card
+from pipeline.writer import EpisodeWriter, wait_for_writer
 from policies.checkpoint import CheckpointError, load_policy, load_training_state, save_pretrained
 from policies.config import PolicyConfig
 from policies.cpu import keep_freed_memory
+from policies.device import resolve_device
 from policies.networks import TwinCritic, make_actor
 from policies.td3 import TD3Config, TD3Learner
 from scenarios import ENV_IDS
@@ -56,10 +61,8 @@ from scenarios.config import RewardConfig
 CHECKPOINT = "pretrained_model"
 FINETUNE_ACTOR_LR = 2e-5
 """Actor learning rate fine-tuning a pretrained actor. Table I gives 2e-6; with Adam that moves
-the actor about as far in 300 episodes as 50 behaviour-cloning steps, and the surrogate's
-interventions did not fall (README, "Fine-tuning": with the demonstrations in the replay,
-2.48 per episode in the 120-episode probe after 150 episodes at 2e-6, 1.93 at 2e-5, from
-TEBC's 2.61)."""
+the actor about as far in 300 episodes as 50 behaviour-cloning steps: too little for it to
+absorb the guide's corrections (docs/experiments.md)."""
 SCRATCH_ACTOR_LR = 2e-4
 """Actor learning rate of the from-scratch methods (Table I)."""
 
@@ -106,10 +109,15 @@ class FinetuneConfig:
     """One of METHODS: pta-rlhg, pta-rl, pa-rlhg, hug-rl, rlfd, td3."""
     init: str | None = None
     """Behaviour-cloned actor (run folder, checkpoint folder or Hub id); pretrained methods only."""
-    dataset: str = "datasets/overtake-demos"
-    """LeRobot dataset every online episode is appended to (created if missing)."""
+    dataset: str | None = None
+    """LeRobot dataset the run's episodes are appended to, created if missing (default: one of
+    the run's own, ``datasets/<scenario>-<method>-s<seed>``)."""
     demonstrations: str | None = None
-    """Dataset preloaded into the replay buffer by rlfd (default: ``dataset`` as it is at start)."""
+    """Demonstrations (read only) that rlfd and the pretrained guided methods preload into the
+    replay buffer."""
+    append_to_demos: bool = False
+    """Allow ``dataset`` to hold demonstrations: the run's episodes then join them, and a later
+    pretraining on that dataset clones them too (refused unless set)."""
     out: str = "outputs/overtake/pta-rlhg-s0"
     """Run folder: checkpoint, episodes.csv, TensorBoard, run.json."""
     episodes: int = 500
@@ -118,6 +126,8 @@ class FinetuneConfig:
     """Seeds networks, noise and replay; episode k is reset with seed ``1000 * (seed + 1) + k``."""
     guide: str = "surrogate"
     """surrogate (scripted stand-in), keyboard or gamepad (a person)."""
+    gamepad_profile: str = "gamepad"
+    """Axis mapping of the gamepad guide: gamepad or g29 (Logitech G29 wheel and pedals)."""
     unguided_episodes: int | None = None
     """Final episodes without guidance (default: 100, or the last fifth of shorter runs)."""
     penalty: float = 1.0
@@ -137,6 +147,8 @@ class FinetuneConfig:
     """Replay capacity (Table I)."""
     threads: int = 2
     """torch CPU threads."""
+    device: str = "auto"
+    """Where the networks learn: auto (CUDA when available), cpu or cuda."""
     density: float = 1.0
     """Training traffic density."""
     rear_vacancy: float = 0.0
@@ -154,7 +166,7 @@ class FinetuneConfig:
     the replay act on them too: the actor keeps imitating its pretraining data while it learns
     from the interventions. Default: on for the guided methods that start from a pretrained
     actor (pta-rlhg, pa-rlhg: their demonstrations exist), off otherwise. Not in Algorithm 1 (its
-    buffer starts empty); measured in the README ("Fine-tuning")."""
+    buffer starts empty)."""
     actor_warmup: int = 2000
     """Critic-only updates before a pretrained actor is fine-tuned (0 for from-scratch methods)."""
     actor_lr: float | None = None
@@ -183,20 +195,16 @@ def episode_seed(seed: int, episode: int) -> int:
     return 1000 * (seed + 1) + episode
 
 
-def build_learner(config: FinetuneConfig, method: Method) -> TD3Learner:
+def build_learner(config: FinetuneConfig, method: Method, device: torch.device) -> TD3Learner:
     td3 = config.td3
     if method.pretrained:
         if config.init is None:
             raise ValueError(f"method {config.method} fine-tunes a pretrained actor: give --init")
-        actor = load_policy(checkpoint_folder(config.init), scenario=config.scenario)
-        if actor.config.kind != method.policy:
-            raise CheckpointError(
-                f"{config.init} holds a {actor.config.kind} actor; {config.method} needs "
-                f"{method.policy}"
-            )
+        folder = checkpoint_folder(config.init)
+        actor = load_policy(folder, scenario=config.scenario, kind=method.policy, device=device)
         lr = FINETUNE_ACTOR_LR if config.actor_lr is None else config.actor_lr
     else:
-        actor = make_actor(PolicyConfig(kind=method.policy, scenario=config.scenario))
+        actor = make_actor(PolicyConfig(kind=method.policy, scenario=config.scenario)).to(device)
         lr = SCRATCH_ACTOR_LR if config.actor_lr is None else config.actor_lr
     warmup = config.actor_warmup if method.pretrained else 0
     td3 = TD3Config(
@@ -208,7 +216,7 @@ def build_learner(config: FinetuneConfig, method: Method) -> TD3Learner:
             "actor_warmup": warmup,
         }
     )
-    return TD3Learner(actor, TwinCritic(actor.config), td3)
+    return TD3Learner(actor, TwinCritic(actor.config).to(device), td3)
 
 
 def to_batch(sample: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -241,161 +249,237 @@ class RandomAgent:
 
 
 def finetune(config: FinetuneConfig) -> dict:
+    config, method = checked_config(config)
+    device = resolve_device(config.device)
+    torch.manual_seed(config.seed)
+    torch.set_num_threads(config.threads)
+    keep_freed_memory()  # process-wide: glibc keeps freed batch memory for reuse
+    out = Path(config.out)
+    run_id = str(out.resolve())
+    check_destination(config, run_id)
+    learner = build_learner(config, method, device)
+    buffer = make_buffer(config, method, learner)
+    rng = np.random.default_rng(config.seed)
+    penalty = config.penalty if method.guidance else None
+    start = Progress()
+    if config.resume:
+        start = _resume(config, learner, buffer, penalty, run_id, rng)
+    if method.demonstrations or config.human_replay:
+        add_to_buffer(buffer, preloaded_demonstrations(config, method), None)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
+    timing = {"drive_s": 0.0, "learn_s": 0.0}
+    with Session(config, method, run_id) as session:
+        progress = _drive(config, method, session, learner, buffer, rng, start, timing)
+    _save(out, learner, progress, rng)
+    result = _summarize(out, config, timing, session.guide)
+    (out / "run.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def checked_config(config: FinetuneConfig) -> tuple[FinetuneConfig, Method]:
+    """The config with its defaults resolved (dataset, human_replay), or a ``ValueError``."""
     if config.method not in METHODS:
         raise ValueError(f"unknown method {config.method!r}; choose one of {list(METHODS)}")
     if config.scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
     if config.updates_per_step < 1:
         raise ValueError(f"--updates_per_step must be at least 1, got {config.updates_per_step}")
+    if config.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {config.episodes}")
     method = METHODS[config.method]
-    config = replace(config, human_replay=replays_humans(config, method))
     check_training_seed(episode_seed(config.seed, 0), config.episodes)
-    torch.manual_seed(config.seed)
-    torch.set_num_threads(config.threads)
-    keep_freed_memory()  # process-wide: glibc keeps freed batch memory for reuse
-    out = Path(config.out)
-    run_id = str(out.resolve())
-    learner = build_learner(config, method)
-    buffer = ReplayBuffer(
+    dataset = config.dataset or default_dataset(config)
+    return replace(config, dataset=dataset, human_replay=replays_humans(config, method)), method
+
+
+def default_dataset(config: FinetuneConfig) -> str:
+    """A dataset of the run's own: ``datasets/<scenario>-<method>-s<seed>``."""
+    return f"datasets/{config.scenario}-{config.method}-s{config.seed}"
+
+
+def check_destination(config: FinetuneConfig, run_id: str) -> None:
+    """Refuse to start over a run, or to append to demonstrations unless asked to."""
+    out, dataset = Path(config.out), Path(config.dataset)
+    if not config.resume and ((out / CHECKPOINT).exists() or (out / "episodes.csv").exists()):
+        raise FileExistsError(f"{out} holds a run already: pass --resume=true or another --out")
+    if not dataset.exists():
+        return
+    wait_for_writer(dataset)
+    summaries = episode_summaries(dataset)
+    if not config.resume and any(s.get("run") == run_id for s in summaries):
+        raise FileExistsError(
+            f"{dataset} holds episodes of the run in {out}: pass --resume=true to continue it"
+        )
+    demos = total_episodes(dataset) - sum("run" in s for s in summaries)
+    same = config.demonstrations and Path(config.demonstrations).resolve() == dataset.resolve()
+    if (demos > 0 or same) and not config.append_to_demos:
+        raise ValueError(
+            f"--dataset={dataset} holds {demos} demonstrations: a fine-tuning run appends to a "
+            f"dataset of its own (default {default_dataset(config)}); pass "
+            "--append_to_demos=true to append to it anyway"
+        )
+
+
+def make_buffer(config: FinetuneConfig, method: Method, learner: TD3Learner) -> ReplayBuffer:
+    actor = learner.actor.config
+    return ReplayBuffer(
         config.buffer_size,
-        state_shape=(
-            learner.actor.config.frames,
-            learner.actor.config.height,
-            learner.actor.config.width,
-        ),
-        action_dim=learner.actor.config.action_dim,
+        state_shape=(actor.frames, actor.height, actor.width),
+        action_dim=actor.action_dim,
         seed=config.seed,
         prioritized=method.prioritized,
     )
-    rng = np.random.default_rng(config.seed)
-    penalty = config.penalty if method.guidance else None
-    dataset = Path(config.dataset)
-    start_episode, steps_done = 0, 0
-    if config.resume:
-        start_episode, steps_done = _resume(config, learner, buffer, penalty, run_id, rng)
-    else:
-        if (out / CHECKPOINT).exists():
-            raise FileExistsError(f"{out} holds a run already: pass --resume=true or another --out")
-    if method.demonstrations or config.human_replay:
-        try:
-            preloaded = demonstrations(Path(config.demonstrations or config.dataset))
-        except FileNotFoundError as error:
-            raise FileNotFoundError(
-                f"{config.method} preloads its demonstrations into the replay buffer: {error}; "
-                "give --demonstrations=<dataset>"
-                + ("" if method.demonstrations else " or --human_replay=false")
-            ) from error
-        add_to_buffer(buffer, preloaded, None)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
-    env = make_training_env(
-        config.scenario, config.density, config.rear_vacancy, config.density_low, config.reward
+
+
+def preloaded_demonstrations(config: FinetuneConfig, method: Method) -> Transitions:
+    """The demonstrations rlfd and the pretrained guided methods put into the replay."""
+    fix = "give --demonstrations=<dataset>" + (
+        "" if method.demonstrations else " or --human_replay=false"
     )
-    base = env.unwrapped
-    fps = base.config["policy_frequency"]
-    guide = (
-        make_guide(
-            RecordConfig(scenario=config.scenario, guide=config.guide, surrogate=config.surrogate)
+    if config.demonstrations is None:
+        raise FileNotFoundError(
+            f"{config.method} preloads demonstrations into the replay buffer: {fix}"
         )
-        if method.guidance
-        else None
-    )
+    try:
+        return demonstrations(Path(config.demonstrations))
+    except FileNotFoundError as error:
+        raise FileNotFoundError(f"{config.method} preloads {error}; {fix}") from error
+
+
+@dataclass
+class Progress:
+    """How far a run is: episodes finished and environment steps driven."""
+
+    episodes: int = 0
+    steps: int = 0
+
+
+class Session:
+    """What a run drives with: environment, guide, dataset writer, MCAP log, TensorBoard.
+    Closing it waits for every episode to reach the dataset and writes the dataset card."""
+
+    def __init__(self, config: FinetuneConfig, method: Method, run_id: str) -> None:
+        self.config, self.run_id = config, run_id
+        self.env = make_training_env(
+            config.scenario, config.density, config.rear_vacancy, config.density_low, config.reward
+        )
+        self.base = self.env.unwrapped
+        fps = self.base.config["policy_frequency"]
+        self.guide = (
+            make_guide(config.scenario, config.guide, config.surrogate, config.gamepad_profile)
+            if method.guidance
+            else None
+        )
+        dataset = Path(config.dataset)
+        features = features_for(self.base.ACTION_NAME)
+        self.writer = EpisodeWriter(dataset, f"local/{dataset.name}", fps, features, self.base.TASK)
+        out = Path(config.out)
+        self.log = McapLog(out / "logs" / f"{time.strftime('%Y%m%d-%H%M%S')}.mcap", fps)
+        self.board = SummaryWriter(out / "tensorboard")
+
+    def __enter__(self) -> Session:
+        self._previous_sigterm = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        signal.signal(signal.SIGTERM, self._previous_sigterm)
+        self.log.close()
+        self.env.close()
+        self.board.close()
+        self.writer.close()
+        dataset = Path(self.config.dataset)
+        if (dataset / "meta" / "info.json").exists():
+            write_card(dataset, self.config.scenario, self.base.TASK)
+
+
+def _drive(config, method, session, learner, buffer, rng, start: Progress, timing) -> Progress:
+    """Episodes ``start.episodes`` .. ``config.episodes - 1``: drive, store, learn, log."""
     tail_start = config.episodes - unguided_tail(config)
-    writer = EpisodeWriter(
-        dataset, f"local/{dataset.name}", fps, features_for(base.ACTION_NAME), base.TASK
-    )
-    log_path = out / "logs" / f"{time.strftime('%Y%m%d-%H%M%S')}.mcap"
-    log = McapLog(log_path, fps)
-    board = SummaryWriter(out / "tensorboard")
-    episodes_csv = out / "episodes.csv"
     agent = PolicyAgent(learner.actor, noise_std=learner.config.exploration_noise, rng=rng)
     random_agent = RandomAgent(rng)
-    timing = {"drive_s": 0.0, "learn_s": 0.0}
-    recent: list[bool] = []
-    previous_sigterm = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    penalty = config.penalty if method.guidance else None
+    progress, recent = start, []
     bar = tqdm(
-        range(start_episode, config.episodes),
-        initial=start_episode,
+        range(start.episodes, config.episodes),
+        initial=start.episodes,
         total=config.episodes,
         desc=f"finetune {config.method} on {config.scenario}",
     )
-    episode = start_episode
-    try:
-        for episode in bar:
-            guided = guide is not None and episode < tail_start
-            scratch_warmup = not method.pretrained and steps_done < config.random_steps
-            t0 = time.perf_counter()
-            learner.actor.eval()
-            frames, summary = run_episode(
-                env,
-                guide if guided else None,
-                episode,
-                episode_seed(config.seed, episode),
-                agent=random_agent if scratch_warmup else agent,
-                log=log,
-            )
-            data = transitions_from_frames(frames, episode)
-            t1 = time.perf_counter()
-            writer.write(
-                frames,
-                {
-                    **summary.__dict__,
-                    "guide": guide.kind if guided else "none",
-                    "surrogate": bool(guided and guide.is_surrogate),
-                    "run": run_id,
-                    "method": config.method,
-                    "run_episode": episode,
-                },
-            )
-            add_to_buffer(buffer, data, penalty)
-            steps_done += len(frames)
-            losses = _learn(
-                learner, buffer, len(frames) * config.updates_per_step, config.learning_starts
-            )
-            learner.decay_lr()
-            timing["drive_s"] += t1 - t0
-            timing["learn_s"] += time.perf_counter() - t1
-            row = {
-                "episode": episode,
-                "seed": summary.seed,
-                "guided": guided,
-                "return": summary.reward,
-                "shaped_return": float(
-                    shaped_reward(data, penalty).sum() if penalty is not None else summary.reward
-                ),
-                "distance": summary.distance,
-                "success": summary.success,
-                "collision": summary.collision,
-                "steps": summary.steps,
-                "interventions": summary.interventions,
-                "intervened_steps": summary.intervened_steps,
-                "updates": learner.updates,
-                **losses,
-                "actor_lr": learner.actor_optimizer.param_groups[0]["lr"],
-            }
-            _append_row(episodes_csv, row)
-            for key in ("return", "shaped_return", "distance", "interventions", "intervened_steps"):
-                board.add_scalar(f"episode/{key}", row[key], episode)
-            board.add_scalar("episode/success", float(row["success"]), episode)
-            for key, value in losses.items():
-                board.add_scalar(f"learner/{key}", value, episode)
-            recent = (recent + [summary.success])[-20:]
-            bar.set_postfix(success=f"{np.mean(recent):.0%}", guided=guided)
-            if (episode + 1) % config.checkpoint_every == 0:
-                _save(out, learner, episode + 1, steps_done, rng)
-        episode = config.episodes
-    finally:
-        signal.signal(signal.SIGTERM, previous_sigterm)
-        log.close()
-        env.close()
-        board.close()
-        writer.close()
-        if (dataset / "meta" / "info.json").exists():
-            write_card(dataset, config.scenario, base.TASK)
-    _save(out, learner, config.episodes, steps_done, rng)
-    result = _summarize(out, config, timing, guide)
-    (out / "run.json").write_text(json.dumps(result, indent=2) + "\n")
-    return result
+    for episode in bar:
+        guide = session.guide if episode < tail_start else None
+        scratch = not method.pretrained and progress.steps < config.random_steps
+        t0 = time.perf_counter()
+        learner.actor.eval()
+        frames, summary = run_episode(
+            session.env,
+            guide,
+            episode,
+            episode_seed(config.seed, episode),
+            agent=random_agent if scratch else agent,
+            log=session.log,
+        )
+        data = transitions_from_frames(frames, episode)
+        t1 = time.perf_counter()
+        session.writer.write(frames, _dataset_summary(summary, guide, session.run_id, config))
+        kill_point("episode_journaled")
+        add_to_buffer(buffer, data, penalty)
+        progress = Progress(episode + 1, progress.steps + len(frames))
+        if guide is not None:
+            guide.notice(f"learning: {len(frames) * config.updates_per_step} updates ...")
+        losses = _learn(
+            learner, buffer, len(frames) * config.updates_per_step, config.learning_starts
+        )
+        learner.decay_lr()
+        timing["drive_s"] += t1 - t0
+        timing["learn_s"] += time.perf_counter() - t1
+        row = _episode_row(episode, summary, guide is not None, data, penalty, learner, losses)
+        _append_row(Path(config.out) / "episodes.csv", row)
+        _log_to_board(session.board, episode, row, losses)
+        recent = (recent + [summary.success])[-20:]
+        bar.set_postfix(success=f"{np.mean(recent):.0%}", guided=guide is not None)
+        if (episode + 1) % config.checkpoint_every == 0:
+            _save(Path(config.out), learner, progress, rng)
+    return progress
+
+
+def _dataset_summary(summary, guide, run_id: str, config: FinetuneConfig) -> dict:
+    return {
+        **summary.__dict__,
+        "guide": guide.kind if guide is not None else "none",
+        "surrogate": bool(guide is not None and guide.is_surrogate),
+        "run": run_id,
+        "method": config.method,
+        "run_episode": summary.episode,
+    }
+
+
+def _episode_row(episode, summary, guided, data, penalty, learner, losses) -> dict:
+    shaped = shaped_reward(data, penalty).sum() if penalty is not None else summary.reward
+    return {
+        "episode": episode,
+        "seed": summary.seed,
+        "guided": guided,
+        "return": summary.reward,
+        "shaped_return": float(shaped),
+        "distance": summary.distance,
+        "success": summary.success,
+        "collision": summary.collision,
+        "steps": summary.steps,
+        "interventions": summary.interventions,
+        "intervened_steps": summary.intervened_steps,
+        "updates": learner.updates,
+        **losses,
+        "actor_lr": learner.actor_optimizer.param_groups[0]["lr"],
+    }
+
+
+def _log_to_board(board: SummaryWriter, episode: int, row: dict, losses: dict) -> None:
+    for key in ("return", "shaped_return", "distance", "interventions", "intervened_steps"):
+        board.add_scalar(f"episode/{key}", row[key], episode)
+    board.add_scalar("episode/success", float(row["success"]), episode)
+    for key, value in losses.items():
+        board.add_scalar(f"learner/{key}", value, episode)
 
 
 def _learn(learner: TD3Learner, buffer: ReplayBuffer, updates: int, learning_starts: int) -> dict:
@@ -447,14 +531,14 @@ def _append_row(path: Path, row: dict) -> None:
         writer.writerow({k: row.get(k, "") for k in ROW_COLUMNS})
 
 
-def _save(out: Path, learner: TD3Learner, episodes: int, steps: int, rng) -> None:
+def _save(out: Path, learner: TD3Learner, progress: Progress, rng) -> None:
     """Write the checkpoint beside the old one, then swap, so a kill leaves one whole."""
     staging, final, old = out / f"{CHECKPOINT}.tmp", out / CHECKPOINT, out / f"{CHECKPOINT}.old"
     shutil.rmtree(staging, ignore_errors=True)
     state = {
         "stage": "finetune",
-        "episodes": episodes,
-        "steps": steps,
+        "episodes": progress.episodes,
+        "steps": progress.steps,
         "learner": learner.state_dict(),
         "rng": rng.bit_generator.state,
     }
@@ -462,33 +546,48 @@ def _save(out: Path, learner: TD3Learner, episodes: int, steps: int, rng) -> Non
     if final.exists():
         shutil.rmtree(old, ignore_errors=True)
         final.rename(old)
+        kill_point("checkpoint_swap")
     staging.rename(final)
     shutil.rmtree(old, ignore_errors=True)
 
 
-def _resume(config, learner, buffer, penalty, run_id, rng) -> tuple[int, int]:
+def _resume(config, learner, buffer, penalty, run_id, rng) -> Progress:
+    """Continue the run in ``out``: from its last checkpoint if it has one, else from the
+    initial policy; either way the run's episodes already in the dataset refill the replay and
+    the count goes on after the last of them. A run that never started starts."""
     out = Path(config.out)
-    folder = out / CHECKPOINT
-    if not (folder / "config.json").exists() and (out / f"{CHECKPOINT}.old").exists():
-        folder = out / f"{CHECKPOINT}.old"  # killed mid-swap
-    state = load_training_state(folder) if (folder / "config.json").exists() else None
-    if state is None or state.get("stage") != "finetune":
-        raise FileNotFoundError(f"no fine-tuning checkpoint to resume in {out}")
-    learner.load_state_dict(state["learner"])
-    rng.bit_generator.state = state["rng"]
+    state = _last_checkpoint(out)
+    if state is not None:
+        learner.load_state_dict(state["learner"])
+        rng.bit_generator.state = state["rng"]
     dataset = Path(config.dataset)
     wait_for_writer(dataset)
-    ours = [s for s in _summaries(dataset) if s.get("run") == run_id]  # what this run appended
-    steps = int(state["steps"])
+    ours = [
+        s for s in episode_summaries(dataset) if s.get("run") == run_id
+    ]  # what this run appended
+    steps = int(state["steps"]) if state is not None else 0
     data = load_transitions(dataset) if ours else None
     if ours:
         mask = np.isin(data.episode_index, sorted(s["index"] for s in ours))
         add_to_buffer(buffer, data.select(mask), penalty)
         steps = int(mask.sum())
     # episodes driven after the checkpoint are in the dataset and the buffer: keep counting
-    done = max([state["episodes"], *[s["run_episode"] + 1 for s in ours]])
+    checkpointed = state["episodes"] if state is not None else 0
+    done = max([checkpointed, *[s["run_episode"] + 1 for s in ours]])
     _repair_rows(out / "episodes.csv", ours, data, done, penalty)
-    return done, steps
+    return Progress(done, steps)
+
+
+def _last_checkpoint(out: Path) -> dict | None:
+    """The training state of the run's checkpoint (the old one if a kill came mid-swap)."""
+    for name in (CHECKPOINT, f"{CHECKPOINT}.old"):
+        folder = out / name
+        if (folder / "config.json").exists():
+            state = load_training_state(folder)
+            if state is None or state.get("stage") != "finetune":
+                raise CheckpointError(f"{folder} is not a fine-tuning checkpoint")
+            return state
+    return None
 
 
 def _repair_rows(path: Path, ours: list[dict], data, done: int, penalty) -> None:
@@ -518,30 +617,18 @@ def _repair_rows(path: Path, ours: list[dict], data, done: int, penalty) -> None
         _append_row(path, row)
 
 
-def _summaries(dataset: Path) -> list[dict]:
-    path = dataset / "meta" / SUMMARIES
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
-def demonstrations(dataset: Path) -> Transitions:
-    """The recorded demonstrations of a dataset: its episodes no fine-tuning run appended."""
-    data = load_transitions(dataset)
-    online = [r["index"] for r in _summaries(dataset) if "run" in r]
-    return data.select(~np.isin(data.episode_index, online))
-
-
 def _summarize(out: Path, config: FinetuneConfig, timing: dict, guide) -> dict:
     with (out / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
-    tail = rows[-unguided_tail(config) or len(rows) :] if rows else []
+    unguided = [r for r in rows if r["guided"] == "False"]
+    # the final window: the unguided tail, or the last fifth of a run guided throughout
+    tail = unguided[-unguided_tail(config) :] if unguided else rows[-max(1, len(rows) // 5) :]
 
     def mean(key, part):
-        return float(np.mean([float(r[key]) for r in part])) if part else float("nan")
+        return float(np.mean([float(r[key]) for r in part])) if part else None
 
     def rate(key, part):
-        return float(np.mean([r[key] == "True" for r in part])) if part else float("nan")
+        return float(np.mean([r[key] == "True" for r in part])) if part else None
 
     return {
         "scenario": config.scenario,
@@ -551,6 +638,7 @@ def _summarize(out: Path, config: FinetuneConfig, timing: dict, guide) -> dict:
         "guide": "none" if guide is None else guide.kind,
         "surrogate": bool(guide is not None and guide.is_surrogate),
         "final_window": len(tail),
+        "final_window_guided": not unguided,
         "final_return_mean": mean("return", tail),
         "final_success_rate": rate("success", tail),
         "final_collision_rate": rate("collision", tail),
@@ -566,12 +654,14 @@ def _exit_on_sigterm(signum, frame) -> None:
     raise SystemExit(128 + signum)
 
 
+@one_line_errors
 def main() -> None:
     config = draccus.parse(config_class=FinetuneConfig)
     result = finetune(config)
+    guided = "guided" if result["final_window_guided"] else "no guidance"
     print(
         f"{config.method} on {config.scenario}: last {result['final_window']} episodes "
-        f"(no guidance) return {result['final_return_mean']:.2f}, success "
+        f"({guided}) return {result['final_return_mean']:.2f}, success "
         f"{result['final_success_rate']:.0%}; interventions {result['interventions_total']} "
         f"(guide: {result['guide']}{', a scripted stand-in' if result['surrogate'] else ''}); "
         f"checkpoint {result['checkpoint']}"

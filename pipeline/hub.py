@@ -23,6 +23,8 @@ from huggingface_hub import get_token, snapshot_download
 from huggingface_hub.utils import filter_repo_objects
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from pipeline.cli import one_line_errors
+
 UPLOADED = [
     "README.md",
     "data/**",
@@ -132,6 +134,7 @@ class HubConfig:
     """Create the Hub repository as private (push)."""
 
 
+@one_line_errors
 def main() -> None:
     config = draccus.parse(config_class=HubConfig)
     if not config.repo_id:

@@ -9,6 +9,7 @@ memory is much faster than lerobot's per-item ``delta_timestamps`` path (``make 
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -17,6 +18,7 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.dataset import Frame, episode_columns
+from pipeline.writer import SUMMARIES
 from scenarios.state import policy_state
 
 
@@ -147,3 +149,18 @@ def split_episodes(
         n_val = 0
     val = np.isin(transitions.episode_index, shuffled[:n_val])
     return transitions.select(~val), transitions.select(val)
+
+
+def episode_summaries(root: Path) -> list[dict]:
+    """The dataset's per-episode outcome rows (``meta/pta_episodes.jsonl``), in write order."""
+    path = Path(root) / "meta" / SUMMARIES
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def demonstrations(root: Path) -> Transitions:
+    """The recorded demonstrations of a dataset: its episodes no fine-tuning run appended."""
+    data = load_transitions(root)
+    online = [r["index"] for r in episode_summaries(root) if "run" in r]
+    return data.select(~np.isin(data.episode_index, online))

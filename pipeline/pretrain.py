@@ -22,13 +22,15 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from pipeline.offline_data import Transitions, load_transitions, split_episodes
+from pipeline.cli import one_line_errors
+from pipeline.offline_data import Transitions, demonstrations, split_episodes
 from pipeline.policy_eval import evaluate_policy, metrics
 from pipeline.protocol import evaluation_seeds, scenario_of_task
-from policies.augment import random_erase, random_shift
+from policies.augment import random_shift
 from policies.checkpoint import save_pretrained
 from policies.config import KINDS, PolicyConfig
 from policies.cpu import keep_freed_memory
+from policies.device import resolve_device
 from policies.networks import make_actor, to_pixels
 
 CHECKPOINT = "pretrained_model"
@@ -59,13 +61,11 @@ class PretrainConfig:
     """Seeds the weights, the split, the batches and the test episodes."""
     threads: int = 2
     """torch CPU threads."""
+    device: str = "auto"
+    """Where the actor learns: auto (CUDA when available), cpu or cuda."""
     shift: int = 4
     """Random translation of the training frames by up to this many pixels (0: none). Not in the
     paper: with 20 demonstrations the actor otherwise memorises exact pixel positions."""
-    erase: float = 0.0
-    """Chance per sample of random erasing (Zhong et al. 2017): a rectangle of 10-40% of each
-    side, anywhere, in both frames, filled with one random grey. Not in the paper: generic
-    occlusion robustness, off by default (see the README's evaluation section)."""
     keep_best: bool = True
     """Save the weights of the lowest validation loss seen (early stopping), not the last ones."""
 
@@ -79,10 +79,11 @@ def validation_loss(actor: torch.nn.Module, data: Transitions, batch_size: int) 
     if len(data) == 0:
         return float("nan")
     total = 0.0
+    device = next(actor.parameters()).device
     with torch.inference_mode():
         for start in range(0, len(data), batch_size):
-            state = torch.from_numpy(data.state[start : start + batch_size])
-            action = torch.from_numpy(data.action[start : start + batch_size])
+            state = torch.from_numpy(data.state[start : start + batch_size]).to(device)
+            action = torch.from_numpy(data.action[start : start + batch_size]).to(device)
             total += bc_loss(actor, state, action).item() * len(action)
     return total / len(data)
 
@@ -90,64 +91,28 @@ def validation_loss(actor: torch.nn.Module, data: Transitions, batch_size: int) 
 def pretrain(config: PretrainConfig) -> dict:
     if config.policy not in KINDS:
         raise ValueError(f"unknown policy {config.policy!r}; choose one of {list(KINDS)}")
+    if config.steps < 1:
+        raise ValueError(f"--steps must be at least 1, got {config.steps}")
+    device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
     keep_freed_memory()  # process-wide: glibc keeps freed batch memory for reuse
     root = Path(config.dataset)
-    transitions = load_transitions(root)
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    tasks = list(LeRobotDatasetMetadata(f"local/{root.name}", root=root).tasks.index)
-    if len(tasks) != 1:
-        raise ValueError(f"{root} holds {len(tasks)} tasks; behaviour cloning needs one scenario")
-    scenario = scenario_of_task(tasks[0])
+    transitions, scenario = load_demonstrations(root)
     train, val = split_episodes(transitions, config.validation_fraction, config.seed)
     actor = make_actor(
         PolicyConfig(kind=config.policy, scenario=scenario, action_dim=train.action.shape[1])
-    )
-    optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
-    rng = np.random.default_rng(config.seed)
-    shifts = torch.Generator().manual_seed(config.seed)
-    best_loss, best_step, best_weights = float("inf"), 0, None
+    ).to(device)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    board = SummaryWriter(out / "tensorboard")
-    curve = []
     start = time.perf_counter()
-    bar = tqdm(range(1, config.steps + 1), desc=f"pretrain {config.policy} on {root.name}")
-    for step in bar:
-        rows = rng.integers(0, len(train), size=config.batch_size)
-        pixels = random_shift(to_pixels(torch.from_numpy(train.state[rows])), config.shift, shifts)
-        pixels = random_erase(pixels, config.erase, shifts)
-        prediction = actor.forward_pixels(pixels)
-        loss = torch.mean((prediction - torch.from_numpy(train.action[rows])) ** 2)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        board.add_scalar("bc/train_loss", loss.item(), step)
-        if step % config.log_every == 0 or step == config.steps:
-            actor.eval()
-            val_loss = validation_loss(actor, val, 512)
-            actor.train()
-            board.add_scalar("bc/validation_loss", val_loss, step)
-            if val_loss < best_loss:
-                best_loss, best_step = val_loss, step
-                best_weights = {k: v.clone() for k, v in actor.state_dict().items()}
-            curve.append({"step": step, "train_loss": loss.item(), "validation_loss": val_loss})
-            bar.set_postfix(train=f"{loss.item():.4f}", val=f"{val_loss:.4f}")
+    fit = _fit(actor, train, val, config, out, desc=f"pretrain {config.policy} on {root.name}")
     seconds = time.perf_counter() - start
-    board.close()
-    with (out / "train_log.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["step", "train_loss", "validation_loss"])
-        writer.writeheader()
-        writer.writerows(curve)
-    if config.keep_best and best_weights is not None:
-        actor.load_state_dict(best_weights)
     actor.eval()
     training_state = {
         "stage": "pretrain",
         "step": config.steps,
-        "optimizer": optimizer.state_dict(),
+        "optimizer": fit.pop("optimizer"),
         "config": asdict(config),
     }
     save_pretrained(actor, out / CHECKPOINT, training_state=training_state)
@@ -162,10 +127,8 @@ def pretrain(config: PretrainConfig) -> dict:
         "steps": config.steps,
         "train_seconds": seconds,
         "samples_per_s": config.steps * config.batch_size / seconds,
-        "final_train_loss": curve[-1]["train_loss"],
-        "final_validation_loss": curve[-1]["validation_loss"],
-        "kept_step": best_step if config.keep_best and best_weights is not None else config.steps,
-        "kept_validation_loss": best_loss,
+        **fit,
+        "validation_explained_variance": explained_variance(fit["kept_validation_loss"], val),
     }
     if config.eval_episodes > 0:
         seeds = evaluation_seeds(config.seed, config.eval_episodes)
@@ -181,12 +144,88 @@ def pretrain(config: PretrainConfig) -> dict:
     return result
 
 
+def load_demonstrations(root: Path) -> tuple[Transitions, str]:
+    """The dataset's demonstrations (not the episodes fine-tuning runs appended) and their
+    scenario, read from the dataset's one task."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    transitions = demonstrations(root)
+    if len(transitions) == 0:
+        raise ValueError(f"{root} holds no demonstrations, only fine-tuning episodes")
+    tasks = list(LeRobotDatasetMetadata(f"local/{root.name}", root=root).tasks.index)
+    if len(tasks) != 1:
+        raise ValueError(f"{root} holds {len(tasks)} tasks; behaviour cloning needs one scenario")
+    return transitions, scenario_of_task(tasks[0])
+
+
+def explained_variance(mse: float, data: Transitions) -> float | None:
+    """1 - MSE / variance of the actions: the fraction of the demonstrated actions' variance
+    the policy explains (0: no better than their mean; None without validation data)."""
+    if len(data) == 0 or not np.isfinite(mse):
+        return None
+    variance = float(np.mean(np.var(data.action, axis=0)))
+    return 1.0 - mse / variance if variance > 0 else None
+
+
+def _fit(actor, train: Transitions, val: Transitions, config: PretrainConfig, out, desc) -> dict:
+    """Eq. 5 by Adam on random-shifted batches, validated every ``log_every`` steps; keeps the
+    best validation weights if asked. Writes ``train_log.csv`` and TensorBoard curves."""
+    device = next(actor.parameters()).device
+    optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
+    rng = np.random.default_rng(config.seed)
+    shifts = torch.Generator().manual_seed(config.seed)
+    best_loss, best_step, best_weights = float("inf"), 0, None
+    board = SummaryWriter(out / "tensorboard")
+    curve = []
+    bar = tqdm(range(1, config.steps + 1), desc=desc)
+    for step in bar:
+        rows = rng.integers(0, len(train), size=config.batch_size)
+        pixels = random_shift(to_pixels(torch.from_numpy(train.state[rows])), config.shift, shifts)
+        prediction = actor.forward_pixels(pixels.to(device))
+        loss = torch.mean((prediction - torch.from_numpy(train.action[rows]).to(device)) ** 2)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        board.add_scalar("bc/train_loss", loss.item(), step)
+        if step % config.log_every == 0 or step == config.steps:
+            actor.eval()
+            val_loss = validation_loss(actor, val, 512)
+            actor.train()
+            board.add_scalar("bc/validation_loss", val_loss, step)
+            if val_loss < best_loss:
+                best_loss, best_step = val_loss, step
+                best_weights = {k: v.clone() for k, v in actor.state_dict().items()}
+            curve.append({"step": step, "train_loss": loss.item(), "validation_loss": val_loss})
+            bar.set_postfix(train=f"{loss.item():.4f}", val=f"{val_loss:.4f}")
+    board.close()
+    with (out / "train_log.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["step", "train_loss", "validation_loss"])
+        writer.writeheader()
+        writer.writerows(curve)
+    kept = config.keep_best and best_weights is not None
+    if kept:
+        actor.load_state_dict(best_weights)
+    return {
+        "optimizer": optimizer.state_dict(),
+        "final_train_loss": curve[-1]["train_loss"],
+        "final_validation_loss": curve[-1]["validation_loss"],
+        "kept_step": best_step if kept else config.steps,
+        "kept_validation_loss": best_loss if kept else curve[-1]["validation_loss"],
+    }
+
+
+def _percent(fraction: float | None) -> str:
+    return "n/a" if fraction is None else f"{fraction:.0%}"
+
+
+@one_line_errors
 def main() -> None:
     config = draccus.parse(config_class=PretrainConfig)
     result = pretrain(config)
     line = (
         f"{config.policy} behaviour cloning on {result['train_frames']} frames: "
-        f"validation loss {result['final_validation_loss']:.4f}"
+        f"validation loss {result['kept_validation_loss']:.4f}, held-out variance explained "
+        f"{_percent(result['validation_explained_variance'])}"
     )
     if "evaluation" in result:
         e = result["evaluation"]

@@ -10,27 +10,21 @@ SIGKILL (see ``pipeline.dataset``).
 
 from __future__ import annotations
 
-import json
 import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
-import gymnasium as gym
 from tqdm import tqdm
 
-from guides import SurrogateConfig, SurrogateHuman
-from guides.gamepad import GamepadGuide
-from guides.keyboard import KeyboardGuide
-from pipeline.dataset import features_for, total_episodes
+from guides import SurrogateConfig
+from pipeline.dataset import features_for
 from pipeline.mcap_log import McapLog
 from pipeline.rollout import run_episode
+from pipeline.session import make_guide, make_training_env, write_card
 from pipeline.writer import EpisodeWriter
 from scenarios import ENV_IDS
-from scenarios.config import RewardConfig
-
-GUIDES = ("surrogate", "keyboard", "gamepad")
 
 
 @dataclass
@@ -62,39 +56,10 @@ class RecordConfig:
     """How the surrogate human behaves."""
 
 
-def make_training_env(
-    scenario: str,
-    density: float,
-    rear_vacancy: float = 0.0,
-    density_low: float | None = None,
-    reward: RewardConfig | None = None,
-) -> gym.Env:
-    """The scenario as recording and fine-tuning drive it."""
-    if not 0.0 <= rear_vacancy < 1.0:
-        raise ValueError(f"rear_vacancy must be in [0, 1), got {rear_vacancy}")
-    if rear_vacancy and scenario != "overtake":
-        raise ValueError("rear_vacancy is an overtaking option (its cars coming from behind)")
-    config = {"rear_vacancy": rear_vacancy} if rear_vacancy else {}
-    if density_low is not None:
-        config["density_low"] = density_low
-    return gym.make(ENV_IDS[scenario], density=density, config=config or None, reward=reward)
-
-
-def make_guide(config: RecordConfig):
-    if config.guide == "surrogate":
-        return SurrogateHuman(config.scenario, config.surrogate)
-    action_name = "steering" if config.scenario == "overtake" else "pedal"
-    if config.guide == "keyboard":
-        return KeyboardGuide(action_name)
-    if config.guide == "gamepad":
-        return GamepadGuide(action_name, config.gamepad_profile)
-    raise ValueError(f"unknown guide {config.guide!r}; choose one of {list(GUIDES)}")
-
-
 def record(config: RecordConfig) -> dict:
     if config.scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
-    guide = make_guide(config)
+    guide = make_guide(config.scenario, config.guide, config.surrogate, config.gamepad_profile)
     env = make_training_env(
         config.scenario, config.density, config.rear_vacancy, config.density_low
     )
@@ -139,49 +104,6 @@ def record(config: RecordConfig) -> dict:
 
 def _exit_on_sigterm(signum, frame) -> None:
     raise SystemExit(128 + signum)  # unwinds through ``finally`` like Ctrl-C: the log is closed
-
-
-def write_card(root: Path, scenario: str, task: str) -> None:
-    rows = []
-    path = root / "meta" / "pta_episodes.jsonl"
-    if path.exists():
-        total = total_episodes(root)
-        by_index = {}
-        for line in path.read_text().splitlines():
-            if line.strip():
-                row = json.loads(line)
-                by_index[row["index"]] = row  # a replayed journal may repeat a row
-        rows = [by_index[i] for i in sorted(by_index) if i < total]
-    guides = sorted(
-        {
-            ("surrogate (scripted stand-in, not a person)" if r["surrogate"] else r["guide"])
-            for r in rows
-        }
-    )
-    n = len(rows)
-    success = sum(r["success"] for r in rows) / n if n else 0.0
-    interventions = sum(r["interventions"] for r in rows)
-    card = f"""---
-tags: [LeRobot, pta-rlhg, highway-env, {scenario}]
----
-# {root.name}
-
-A LeRobotDataset v3.0 recorded by pta-rlhg on highway-env.
-
-- scenario: `{scenario}` ({task})
-- guide: {", ".join(guides) or "none"}
-- episodes: {n}, frames: {sum(r["steps"] for r in rows)}
-- success rate: {success:.0%}
-- interventions: {interventions} ({sum(r["intervened_steps"] for r in rows)} guided steps)
-
-Features: `observation.image` (45x80x3 RGB), `observation.state`, `action`, `next.reward`,
-`next.done`, `complementary_info.is_intervention` (the guide was in control),
-`complementary_info.policy_action` (the agent's proposal; equal to `action` in demonstrations),
-`complementary_info.collision`, `complementary_info.is_success`, `complementary_info.distance`.
-"""
-    tmp = root / "README.md.tmp"
-    tmp.write_text(card)
-    tmp.replace(root / "README.md")
 
 
 def main() -> None:

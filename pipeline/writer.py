@@ -41,6 +41,7 @@ from pipeline.dataset import (
     open_dataset,
     total_episodes,
 )
+from pipeline.faults import kill_point
 
 POLL_S = 0.05
 SUMMARIES = "pta_episodes.jsonl"
@@ -52,13 +53,29 @@ def journal_dir(root: Path) -> Path:
     return root.parent / f".{root.name}.journal"
 
 
-def _pending(journal: Path, written: int) -> list[tuple[int, Path]]:
-    """Journaled episodes not yet in the dataset, in order."""
+def _pending(journal: Path, root: Path) -> list[tuple[int, Path]]:
+    """Journaled episodes not yet in the dataset, in order. A journaled episode already in the
+    dataset (a crash came before its deletion) is deleted once its summary row is written too:
+    the crash may have come between the dataset's append and the summaries."""
+    written = total_episodes(root)
     found = sorted((int(p.stem.split("_")[1]), p) for p in journal.glob("episode_*.npz"))
-    for index, path in found:
-        if index < written:
-            path.unlink()  # written before a crash that came ahead of its deletion
+    done = [(i, p) for i, p in found if i < written]
+    if done:
+        _append_summaries(root, [dict(np.load(p)) for _, p in done], skip_known=True)
+        for _, path in done:
+            path.unlink()
     return [(i, p) for i, p in found if i >= written]
+
+
+def _append_summaries(root: Path, contents: list[dict], skip_known: bool = False) -> None:
+    path = Path(root) / "meta" / SUMMARIES
+    known = set()
+    if skip_known and path.exists():
+        known = {json.loads(line)["index"] for line in path.read_text().splitlines() if line}
+    rows = [str(c["summary"]) for c in contents]
+    rows = [r for r in rows if json.loads(r)["index"] not in known]
+    with path.open("a") as f:
+        f.writelines(row + "\n" for row in rows)
 
 
 class EpisodeWriter:
@@ -77,7 +94,7 @@ class EpisodeWriter:
                 shutil.rmtree(self.root)
             open_dataset(self.root, repo_id, fps, features, task)
             written = total_episodes(self.root)
-            pending = _pending(self.journal, written)
+            pending = _pending(self.journal, self.root)
             self.next_episode = written + len(pending)
             """Index the next written episode gets (journaled episodes included)."""
             self._process, self._conn = self._start()
@@ -206,13 +223,13 @@ def _serve(root: Path, repo_id: str, fps: int, features: dict, task: str, conn, 
                     closing |= conn.recv() == "close"
             except (EOFError, OSError):
                 closing = True  # the recorder is gone: write what it journaled, then exit
-            pending = _pending(journal, total_episodes(root))
+            pending = _pending(journal, root)
             if pending:
                 contents = [dict(np.load(path)) for _, path in pending]
                 episodes = [frames_from_columns(c) for c in contents]
                 append_episodes(root, repo_id, fps, features, task, episodes)
-                with (root / "meta" / SUMMARIES).open("a") as f:
-                    f.writelines(str(c["summary"]) + "\n" for c in contents)
+                kill_point("dataset_summaries")
+                _append_summaries(root, contents)
                 for _, path in pending:
                     path.unlink()
             elif closing or stopping:

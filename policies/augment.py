@@ -1,5 +1,5 @@
-"""Image augmentations of pixel batches ``(B, frames, H, W)`` in [0, 1], shared by behaviour
-cloning and TD3 (not in the paper; README, "Pretraining" and "Fine-tuning")."""
+"""Image augmentation of pixel batches ``(B, frames, H, W)`` in [0, 1] for behaviour cloning
+(not in the paper: with a few demonstrations an actor otherwise memorises exact pixel positions)."""
 
 from __future__ import annotations
 
@@ -19,26 +19,3 @@ def random_shift(pixels: torch.Tensor, pad: int, generator: torch.Generator) -> 
     batch = torch.arange(n)[:, None, None, None]
     channel = torch.arange(pixels.shape[1])[None, :, None, None]
     return padded[batch, channel, rows, cols]
-
-
-def random_erase(pixels: torch.Tensor, chance: float, generator: torch.Generator) -> torch.Tensor:
-    """Erase one random rectangle per chosen sample, the same in every frame of its stack."""
-    if chance == 0.0:
-        return pixels
-    n, _, h, w = pixels.shape
-    chosen = torch.rand(n, generator=generator) < chance
-    size_h = (torch.rand(n, generator=generator) * 0.3 + 0.1) * h
-    size_w = (torch.rand(n, generator=generator) * 0.3 + 0.1) * w
-    top = torch.rand(n, generator=generator) * (h - size_h)
-    left = torch.rand(n, generator=generator) * (w - size_w)
-    rows = torch.arange(h)[None, :, None]
-    cols = torch.arange(w)[None, None, :]
-    inside = (
-        (rows >= top[:, None, None])
-        & (rows < (top + size_h)[:, None, None])
-        & (cols >= left[:, None, None])
-        & (cols < (left + size_w)[:, None, None])
-        & chosen[:, None, None]
-    )[:, None]
-    fill = torch.rand(n, generator=generator)[:, None, None, None].expand_as(pixels)
-    return torch.where(inside, fill, pixels)

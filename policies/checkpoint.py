@@ -126,10 +126,11 @@ def load_policy(
     scenario: str | None = None,
     action_dim: int | None = None,
     device: str | torch.device = "cpu",
+    kind: str | None = None,
 ) -> Actor:
     """The actor saved at a folder or Hub repo id, checked against what the caller expects.
 
-    ``scenario`` / ``action_dim``, when given, must match the checkpoint's; any mismatch,
+    ``scenario`` / ``action_dim`` / ``kind``, when given, must match the checkpoint's; any mismatch,
     unknown kind, missing or corrupt weights, or weights that do not fit the config raise
     :class:`CheckpointError` naming the problem and the path.
     """
@@ -139,6 +140,8 @@ def load_policy(
         raise CheckpointError(
             f"{folder} holds a policy for scenario {config.scenario!r}, not {scenario!r}"
         )
+    if kind is not None and config.kind != kind:
+        raise CheckpointError(f"{folder} holds a {config.kind} actor, not a {kind} one")
     if action_dim is not None and config.action_dim != action_dim:
         raise CheckpointError(
             f"{folder} holds a policy with action_dim {config.action_dim}, not {action_dim}"

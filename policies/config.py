@@ -13,8 +13,6 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
-from scenarios import ENV_IDS
-
 KINDS = ("pta", "cnn")
 """pta: conv encoder -> Transformer -> MLP decoder (the paper's actor); cnn: no Transformer."""
 
@@ -29,7 +27,8 @@ class PolicyConfig:
     kind: str = "pta"
     """pta (Transformer-enabled actor) or cnn (the same encoder and decoder, no Transformer)."""
     scenario: str = "overtake"
-    """Scenario the policy drives: overtake (action = steering) or left_turn (action = pedal)."""
+    """Scenario the policy drives: overtake (action = steering) or left_turn (action = pedal).
+    A label checked against the simulator by the pipeline, not here: policies know no simulator."""
     action_dim: int = 1
     """Size of the action vector, every entry in [-1, 1]."""
     frames: int = 2
@@ -65,8 +64,8 @@ class PolicyConfig:
             setattr(self, name, tuple(getattr(self, name)))
         if self.kind not in KINDS:
             raise ValueError(f"kind must be one of {list(KINDS)}, got {self.kind!r}")
-        if self.scenario not in ENV_IDS:
-            raise ValueError(f"scenario must be one of {sorted(ENV_IDS)}, got {self.scenario!r}")
+        if not self.scenario or not isinstance(self.scenario, str):
+            raise ValueError(f"scenario must name a scenario, got {self.scenario!r}")
         positive = ["action_dim", "frames", "height", "width", "conv_channels", "d_model"]
         positive += ["heads", "layers", "ff_dim"]
         for name in positive:

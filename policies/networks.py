@@ -128,18 +128,6 @@ class Actor(nn.Module):
         tokens = self.tokens(self.encoder(pixels))
         return torch.tanh(self.decoder(tokens.flatten(1)))
 
-    @classmethod
-    def from_pretrained(cls, path_or_repo_id: str, **expected) -> Actor:
-        """Load a saved actor of this class; see :func:`policies.checkpoint.load_policy`."""
-        from policies.checkpoint import CheckpointError, load_policy  # it imports this module
-
-        actor = load_policy(path_or_repo_id, **expected)
-        if not isinstance(actor, cls):
-            raise CheckpointError(
-                f"{path_or_repo_id} holds a {type(actor).__name__}, not a {cls.__name__}"
-            )
-        return actor
-
 
 class PTAActor(Actor):
     """The paper's Transformer-enabled actor: one token per position of the conv feature map,

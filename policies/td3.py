@@ -23,7 +23,6 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from policies.augment import random_shift
 from policies.networks import Actor, TwinCritic, to_pixels
 
 
@@ -52,23 +51,14 @@ class TD3Config:
     w_intervention: float = 3.0
     """w_I of Eq. 15. The squared error is *summed* over the batch's intervention samples while
     ``-Q`` is averaged, as in the Hug-RL code (``3 * sum``): where there is human data the
-    supervised term dominates. Measured (README, "Fine-tuning"): with a batch mean instead
-    (128 times weaker at equal w_I), 60 episodes from TEBC left a success rate of 0 at training
-    density; with the sum, 0.6."""
-    q_scale: float = 0.0
-    """0: the paper's ``-Q`` term. > 0: ``-q_scale * Q / mean|Q|`` (the batch's, detached), TD3+BC's
-    normalisation (Fujimoto & Gu 2021, 2.5 there): the supervised term then keeps its weight
-    whatever the scale of the returns. Not in the paper."""
+    supervised term dominates (a batch mean would make it 128 times weaker at equal w_I)."""
     actor_warmup: int = 0
     """Critic updates before the first actor step. A fresh critic's action gradient is noise;
-    followed by a pretrained actor it undoes the pretraining (measured: README)."""
+    followed by a pretrained actor it undoes the pretraining."""
     exploration_noise: float = 0.1
     """Std of the Gaussian noise the caller adds to actions while collecting (``act``)."""
     seed: int = 0
-    """Seed of the learner's own generators: target policy noise and augmentation."""
-    shift: int = 0
-    """Random translation of each update's states and next states by up to this many pixels,
-    drawn independently (DrQ, Kostrikov et al. 2020); 0: none, the paper's. Not in the paper."""
+    """Seed of the learner's target policy noise."""
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.policy_delay < 1:
@@ -77,10 +67,8 @@ class TD3Config:
             raise ValueError(f"need 0 <= gamma <= 1 and 0 < tau <= 1, got {self.gamma}, {self.tau}")
         if min(self.actor_lr, self.critic_lr, self.lr_decay) <= 0.0:
             raise ValueError("learning rates and lr_decay must be positive")
-        if min(self.policy_noise, self.noise_clip, self.w_intervention, self.q_scale) < 0.0:
-            raise ValueError(
-                "policy_noise, noise_clip, w_intervention and q_scale must be non-negative"
-            )
+        if min(self.policy_noise, self.noise_clip, self.w_intervention) < 0.0:
+            raise ValueError("policy_noise, noise_clip and w_intervention must be non-negative")
 
 
 BATCH_KEYS = ("state", "action", "reward", "next_state", "done", "is_intervention", "weight")
@@ -121,7 +109,6 @@ class TD3Learner:
         )
         self.device = next(actor.parameters()).device
         self.generator = torch.Generator(device=self.device).manual_seed(self.config.seed)
-        self.augment_generator = torch.Generator().manual_seed(self.config.seed + 1)
         self.updates = 0
         self.td_errors = np.zeros(0, dtype=np.float32)
 
@@ -144,9 +131,6 @@ class TD3Learner:
         size = batch["state"].shape[0]
         # Each state is converted once and shared by the networks that read it.
         pixels, next_pixels = to_pixels(batch["state"]), to_pixels(batch["next_state"])
-        if self.config.shift > 0:
-            pixels = random_shift(pixels, self.config.shift, self.augment_generator)
-            next_pixels = random_shift(next_pixels, self.config.shift, self.augment_generator)
         action = batch["action"].float().reshape(size, -1)
         reward, done = per_sample(batch, "reward", size), per_sample(batch, "done", size)
         is_intervention = per_sample(batch, "is_intervention", size)
@@ -212,8 +196,6 @@ class TD3Learner:
             features = self.critic.features(pixels)
         q1 = self.critic.head(features, policy_action)[0]
         loss = -q1.mean()
-        if self.config.q_scale > 0.0:
-            loss = loss * (self.config.q_scale / q1.detach().abs().mean().clamp_min(1e-6))
         if self.config.human_guidance:
             squared_error = ((action.to(policy_action.dtype) - policy_action) ** 2).sum(dim=-1)
             guided = is_intervention.to(policy_action.dtype) * squared_error

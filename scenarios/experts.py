@@ -54,13 +54,14 @@ class OvertakeExpert:
     ``perception`` says which vehicles the gaps are judged from: ``full``, every vehicle (the
     simulator's true state: the demonstrator and the surrogate human); ``camera``, only those the
     ego's camera frame shows at this step (``DrivingScenario.camera_shows``, blind spot included:
-    what a policy on the current frames can know); ``camera_memory``, those plus every vehicle
-    seen earlier in the episode, placed where it would be now at its last seen velocity.
-    ``lane_change_heading`` caps the heading relative to the lane while it moves across [rad]:
-    how briskly it changes lanes (0.12 rad at ~10 m/s: about 3.5 s for one lane).
+    what a policy on the current frames can know; the perception bound's diagnostic).
+    While it moves across, its heading relative to the lane is capped at
+    :data:`LANE_CHANGE_HEADING`.
     """
 
-    PERCEPTIONS = ("full", "camera", "camera_memory")
+    PERCEPTIONS = ("full", "camera")
+    LANE_CHANGE_HEADING = 0.12
+    """Heading cap of a lane change [rad]: at ~10 m/s about 3.5 s for one lane."""
 
     def __init__(
         self,
@@ -69,7 +70,6 @@ class OvertakeExpert:
         rear_margin: float = 5.0,
         rear_headway: float = 1.5,
         perception: str = "full",
-        lane_change_heading: float = 0.12,
     ) -> None:
         if perception not in self.PERCEPTIONS:
             raise ValueError(f"perception must be one of {self.PERCEPTIONS}, got {perception!r}")
@@ -78,30 +78,17 @@ class OvertakeExpert:
         self.rear_margin = rear_margin
         self.rear_headway = rear_headway
         self.perception = perception
-        self.lane_change_heading = lane_change_heading
         self.target_lane: int | None = None
-        self._seen: dict[int, tuple] = {}  # id -> (time, position, velocity, speed, length)
 
     def reset(self) -> None:
         self.target_lane = None
-        self._seen = {}
 
     def _known_vehicles(self, env) -> list[tuple[np.ndarray, float, float]]:
         """(position, speed, length) of every vehicle the expert knows of (``perception``)."""
         others = [v for v in env.road.vehicles if v is not env.vehicle]
-        if self.perception != "full":
+        if self.perception == "camera":
             others = [v for v in others if env.camera_shows(v)]
-        known = [(v.position, v.speed, v.LENGTH) for v in others]
-        if self.perception != "camera_memory":
-            return known
-        for v in others:
-            velocity = v.speed * np.array([np.cos(v.heading), np.sin(v.heading)])
-            self._seen[id(v)] = (env.time, v.position.copy(), velocity, v.speed, v.LENGTH)
-        shown = {id(v) for v in others}
-        for key, (time, position, velocity, speed, length) in self._seen.items():
-            if key not in shown:
-                known.append((position + velocity * (env.time - time), speed, length))
-        return known
+        return [(v.position, v.speed, v.LENGTH) for v in others]
 
     def _lane(self, env, paper_lane: int):
         return env.road.network.get_lane(("0", "1", env.LANES - paper_lane))
@@ -142,7 +129,7 @@ class OvertakeExpert:
                     self.target_lane = current
         lane = self._lane(env, self.target_lane)
         steering = lane_keeping_steering(
-            ego, lane, ego.MAX_STEERING, max_heading=self.lane_change_heading
+            ego, lane, ego.MAX_STEERING, max_heading=self.LANE_CHANGE_HEADING
         )
         return np.array([steering], dtype=np.float32)
 

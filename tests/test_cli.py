@@ -9,7 +9,7 @@ CONFIGS = [
     ("pipeline.record", "RecordConfig"),
     ("pipeline.pretrain", "PretrainConfig"),
     ("pipeline.finetune", "FinetuneConfig"),
-    ("pipeline.study", "StudyConfig"),
+    ("evaluation.study", "StudyConfig"),
     ("pipeline.hub", "HubConfig"),
     ("evaluation.evaluate", "EvaluateConfig"),
     ("evaluation.report", "ReportConfig"),

@@ -131,17 +131,3 @@ def test_axis_inversion_by_configuration():
     assert inverted.read(-0.5) == pytest.approx(0.5)
     with pytest.raises(ValueError, match="profile"):
         GamepadGuide("steering", profile="wheel", window=False)
-
-
-def test_the_surrogates_expert_changes_lanes_as_briskly_as_configured():
-    def first_demonstrated_steering(heading):
-        env = gym.make(scenarios.ENV_IDS["overtake"])
-        env.reset(seed=0)
-        guide = SurrogateHuman(
-            "overtake", SurrogateConfig(action_noise=0.0, lane_change_heading=heading)
-        )
-        assert guide.expert.lane_change_heading == heading
-        return float(guide(env, None).action[0])
-
-    brisk, default = first_demonstrated_steering(0.2), first_demonstrated_steering(0.12)
-    assert brisk < default < 0.0, "both steer left into lane 2; the brisker one harder"

@@ -64,23 +64,22 @@ def test_the_blind_spot_hides_a_car_behind_left_and_the_frame_ends_behind_it():
     assert not base.camera_shows(car)
 
 
-def test_the_camera_expert_ignores_what_the_camera_misses_and_memory_keeps_it():
-    """A fast car 9 m behind in the target lane makes the gap unsafe; hidden in the blind spot, only
-    an expert that saw it before (and extrapolates it) still refuses the gap."""
+def test_the_camera_expert_ignores_what_the_camera_misses():
+    """A fast car 9 m behind in the target lane makes the gap unsafe; hidden in the blind spot,
+    the camera expert accepts the gap, the full one still refuses it."""
     base, car = _overtake_with_one_car("road_users")
     target = base.paper_lane() + 1
     lane = base.road.network.get_lane(("0", "1", base.LANES - target))
     car.speed = base.vehicle.speed + 8.0
-    full, camera, memory = (OvertakeExpert(perception=p) for p in OvertakeExpert.PERCEPTIONS)
+    full, camera = (OvertakeExpert(perception=p) for p in OvertakeExpert.PERCEPTIONS)
     lateral = lane.local_coordinates(base.vehicle.position)[1]
     car.position = base.vehicle.position + np.array([-2.5, -lateral])  # beside it, in view
     assert base.camera_shows(car)
-    assert not memory.gap_is_safe(base, target)
+    assert not camera.gap_is_safe(base, target)
     car.position = base.vehicle.position + np.array([-9.0, -lateral])  # into the blind spot
     assert not base.camera_shows(car)
     assert not full.gap_is_safe(base, target)
     assert camera.gap_is_safe(base, target)
-    assert not memory.gap_is_safe(base, target)
 
 
 def test_an_unknown_perception_is_refused():
@@ -96,7 +95,7 @@ def test_perception_bound_drives_the_protocols_episodes_for_each_perception(tmp_
     assert all(m["episodes"] == 6 for m in result["by_perception"].values())
     with (tmp_path / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 3 * 6
+    assert len(rows) == len(OvertakeExpert.PERCEPTIONS) * 6
     protocol = [
         (reset_seed, round(density, 6))
         for seed in range(2)
@@ -110,20 +109,6 @@ def test_perception_bound_drives_the_protocols_episodes_for_each_perception(tmp_
         ]
         assert drove == protocol, "the probe drives make evaluate's test episodes"
     assert json.loads((tmp_path / "metrics.json").read_text())["driver"] == "scripted expert"
-
-
-def test_a_brisker_lane_change_reaches_the_next_lane_sooner():
-    def steps_to_lane_2(heading):
-        env = gym.make(ENV_IDS["overtake"])
-        env.reset(seed=0)
-        expert = OvertakeExpert(lane_change_heading=heading)
-        for step in range(75):
-            env.step(expert(env))
-            if env.unwrapped.paper_lane() == 2:
-                return step
-        raise AssertionError("the expert never reached lane 2")
-
-    assert steps_to_lane_2(0.2) < steps_to_lane_2(0.12)
 
 
 def test_the_probes_expert_settings_default_to_the_demonstrators():

@@ -34,7 +34,7 @@ def test_config_validation_names_the_problem():
     with pytest.raises(ValueError, match="kind"):
         PolicyConfig(kind="rnn")
     with pytest.raises(ValueError, match="scenario"):
-        PolicyConfig(scenario="parking")
+        PolicyConfig(scenario="")
     with pytest.raises(ValueError, match="leave no output"):
         PolicyConfig(kernel_sizes=(40, 8), strides=(4, 4))
     with pytest.raises(ValueError, match="unknown PolicyConfig fields"):
@@ -133,10 +133,10 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path, kind):
     state = states(6)
     with torch.inference_mode():
         assert torch.equal(loaded(state), actor(state))
-    assert type(actor).from_pretrained(str(folder)).config == actor.config
-    other = CNNActor if kind == "pta" else PTAActor
-    with pytest.raises(CheckpointError, match=f"not a {other.__name__}"):
-        other.from_pretrained(folder)
+    assert load_policy(str(folder), kind=kind).config == actor.config
+    other = "cnn" if kind == "pta" else "pta"
+    with pytest.raises(CheckpointError, match=f"not a {other} one"):
+        load_policy(folder, kind=other)
     resumed = load_training_state(folder)
     assert resumed["step"] == 7
     for name, value in extra["critic"].items():

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from evaluation.report import ReportConfig, report
-from pipeline.study import PROFILES, StudyConfig, plan, resolve, study
+from evaluation.study import PROFILES, StudyConfig, plan, resolve, study
 
 TINY = dict(
     profile="quick",

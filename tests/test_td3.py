@@ -74,14 +74,6 @@ def test_the_supervised_term_is_summed_so_it_does_not_shrink_with_the_batch():
     assert supervised(small) > 0
 
 
-def test_q_scale_normalises_the_q_term_like_td3_bc():
-    learner = make_learner(q_scale=2.5)
-    batch = make_batch(interventions=0.0)
-    q1 = q1_of_policy(learner, batch["state"])
-    loss = learner.actor_loss(batch["state"], batch["action"], batch["is_intervention"])
-    torch.testing.assert_close(loss, -2.5 * q1.mean() / q1.abs().mean())
-
-
 def test_critic_loss_falls_on_a_fixed_batch():
     learner = make_learner(critic_lr=1e-3)
     batch = make_batch(size=32)
@@ -203,14 +195,3 @@ def test_random_shift_translates_each_sample_within_the_pad():
         assert len(rows) == 1 and abs(rows.item() - 20) <= 4 and abs(cols.item() - 40) <= 4
         assert torch.equal(sample[0], sample[1])  # both frames of a stack move together
     assert len({tuple(torch.nonzero(s[0])[0].tolist()) for s in shifted}) > 10
-
-
-def test_shift_augments_what_the_critic_sees_and_stays_reproducible():
-    batch = make_batch(size=8)
-    plain = make_learner(seed=1)
-    plain.update(batch)
-    shifted = [make_learner(seed=1, shift=4) for _ in range(2)]
-    for learner in shifted:
-        learner.update(batch)
-    assert np.array_equal(shifted[0].td_errors, shifted[1].td_errors)
-    assert not np.allclose(plain.td_errors, shifted[0].td_errors)

@@ -54,7 +54,7 @@ def test_rear_vacancy_leaves_cars_from_behind_out_of_training_episodes():
 
 
 def test_rear_vacancy_is_refused_outside_overtaking_and_outside_0_1():
-    from pipeline.record import make_training_env
+    from pipeline.session import make_training_env
 
     with pytest.raises(ValueError, match="overtaking option"):
         make_training_env("left_turn", 1.0, rear_vacancy=0.2)

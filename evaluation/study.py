@@ -1,7 +1,7 @@
 """``make reproduce``: the whole study as a sweep of trials on Ray, resumable.
 
-    python -m pipeline.study --profile=quick        # local Ray, one trial per CPU
-    RAY_ADDRESS=ray://head:10001 python -m pipeline.study --profile=paper   # a cluster
+    python -m evaluation.study --profile=quick        # local Ray, one trial per CPU
+    RAY_ADDRESS=ray://head:10001 python -m evaluation.study --profile=paper   # a cluster
 
 Trials, per scenario: record the demonstrations (the surrogate human, a scripted stand-in) ->
 behaviour cloning of BC (CNN) and TEBC (PTA) -> fine-tuning of each RL method x seed (each run
@@ -29,6 +29,8 @@ from pathlib import Path
 
 import draccus
 
+from evaluation.report import ReportConfig, report, table_markdown
+from pipeline.cli import one_line_errors
 from pipeline.finetune import METHODS
 from pipeline.protocol import TEST_BLIND_SPOT
 from pipeline.writer import journal_dir
@@ -348,8 +350,6 @@ def study(config: StudyConfig) -> dict:
             "them (finished trials are kept)"
         )
     if config.report:
-        from evaluation.report import ReportConfig, report, table_markdown
-
         path = report(
             ReportConfig(
                 runs=str(root),
@@ -368,6 +368,7 @@ def _remote_trial(trial: Trial, log_root: Path, *needs) -> dict:
     return run_trial(trial, log_root)
 
 
+@one_line_errors
 def main() -> None:
     config = draccus.parse(config_class=StudyConfig)
     summary = study(config)

@@ -1,0 +1,97 @@
+"""What recording and fine-tuning share: the training environment, the guide, the dataset card."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+
+from guides import Guide, SurrogateConfig, SurrogateHuman
+from guides.gamepad import GamepadGuide
+from guides.keyboard import KeyboardGuide
+from pipeline.dataset import total_episodes
+from scenarios import ENV_IDS
+from scenarios.config import RewardConfig
+
+GUIDES = ("surrogate", "keyboard", "gamepad")
+"""surrogate: the scripted stand-in; keyboard, gamepad: a person in a pygame window."""
+
+
+def make_training_env(
+    scenario: str,
+    density: float,
+    rear_vacancy: float = 0.0,
+    density_low: float | None = None,
+    reward: RewardConfig | None = None,
+) -> gym.Env:
+    """The scenario as recording and fine-tuning drive it."""
+    if not 0.0 <= rear_vacancy < 1.0:
+        raise ValueError(f"rear_vacancy must be in [0, 1), got {rear_vacancy}")
+    if rear_vacancy and scenario != "overtake":
+        raise ValueError("rear_vacancy is an overtaking option (its cars coming from behind)")
+    config = {"rear_vacancy": rear_vacancy} if rear_vacancy else {}
+    if density_low is not None:
+        config["density_low"] = density_low
+    return gym.make(ENV_IDS[scenario], density=density, config=config or None, reward=reward)
+
+
+def make_guide(
+    scenario: str,
+    guide: str,
+    surrogate: SurrogateConfig | None = None,
+    gamepad_profile: str = "gamepad",
+) -> Guide:
+    """The guide that demonstrates or takes over: the surrogate (a scripted stand-in) or a
+    person at a keyboard, gamepad or wheel."""
+    if guide == "surrogate":
+        return SurrogateHuman(scenario, surrogate)
+    action_name = "steering" if scenario == "overtake" else "pedal"
+    if guide == "keyboard":
+        return KeyboardGuide(action_name)
+    if guide == "gamepad":
+        return GamepadGuide(action_name, gamepad_profile)
+    raise ValueError(f"unknown guide {guide!r}; choose one of {list(GUIDES)}")
+
+
+def write_card(root: Path, scenario: str, task: str) -> None:
+    rows = []
+    path = root / "meta" / "pta_episodes.jsonl"
+    if path.exists():
+        total = total_episodes(root)
+        by_index = {}
+        for line in path.read_text().splitlines():
+            if line.strip():
+                row = json.loads(line)
+                by_index[row["index"]] = row  # a replayed journal may repeat a row
+        rows = [by_index[i] for i in sorted(by_index) if i < total]
+    guides = sorted(
+        {
+            ("surrogate (scripted stand-in, not a person)" if r["surrogate"] else r["guide"])
+            for r in rows
+        }
+    )
+    n = len(rows)
+    success = sum(r["success"] for r in rows) / n if n else 0.0
+    interventions = sum(r["interventions"] for r in rows)
+    card = f"""---
+tags: [LeRobot, pta-rlhg, highway-env, {scenario}]
+---
+# {root.name}
+
+A LeRobotDataset v3.0 recorded by pta-rlhg on highway-env.
+
+- scenario: `{scenario}` ({task})
+- guide: {", ".join(guides) or "none"}
+- episodes: {n}, frames: {sum(r["steps"] for r in rows)}
+- success rate: {success:.0%}
+- interventions: {interventions} ({sum(r["intervened_steps"] for r in rows)} guided steps)
+
+Features: `observation.image` (45x80x3 RGB), `observation.state`, `action`, `next.reward`,
+`next.done`, `complementary_info.is_intervention` (the guide was in control),
+`complementary_info.policy_action` (the agent's proposal; equal to `action` in demonstrations),
+`complementary_info.collision`, `complementary_info.is_success`, `complementary_info.distance`.
+"""
+    tmp = root / "README.md.tmp"
+    tmp.write_text(card)
+    tmp.replace(root / "README.md")
