@@ -87,11 +87,21 @@ finetune: install
 
 ## The paper's test protocol (no guidance, density 0.6-0.8, blind spot, disjoint seeds):
 ## make evaluate CHECKPOINT=outputs/overtake/pta-bc EPISODES=50 SEEDS=3 OUT=outputs/eval/overtake-pta-bc
+## VIDEOS=n also films the first n failed and first n successful test episodes into OUT/videos/.
 SEEDS ?= 3
 BLIND_SPOT ?= road_users
+VIDEOS ?= 0
 evaluate: install
-	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) --blind_spot=$(BLIND_SPOT) \
+	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) --blind_spot=$(BLIND_SPOT) --videos=$(VIDEOS) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/eval/$(notdir $(CHECKPOINT)))
+
+## Watch a dataset's episodes: an MP4 and a PNG per episode (docs/videos.md); EPISODE empty: all.
+## make visualize DATASET=datasets/overtake-demos EPISODE=3 OUT=outputs/videos/overtake-demos
+EPISODE ?=
+.PHONY: visualize
+visualize: install
+	$(PY) -m evaluation.visualize --dataset=$(DATASET) $(if $(EPISODE),--episode=$(EPISODE)) \
+		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/videos/$(notdir $(DATASET)))
 
 ## Share a dataset or a checkpoint on the Hugging Face Hub, or bring a dataset into datasets/:
 ## make push DATASET=datasets/overtake-demos REPO_ID=user/name   make push CHECKPOINT=outputs/overtake/pta-bc REPO_ID=user/name
@@ -107,7 +117,17 @@ lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+## tests/test_person.py drives the recorder in a real X server: on Debian, the X tools it needs
+## are installed here when missing (as root, or with sudo -n); without apt the test skips.
+X_TOOLS := xvfb xdotool x11-utils imagemagick
 test: lint
+	@if ! command -v Xvfb >/dev/null || ! command -v xdotool >/dev/null \
+		|| ! command -v xwininfo >/dev/null || ! command -v import >/dev/null; then \
+		if ! command -v apt-get >/dev/null; then echo "no apt-get: tests/test_person.py will skip"; \
+		else SUDO=$$([ "$$(id -u)" = 0 ] || echo "sudo -n"); \
+			$$SUDO env DEBIAN_FRONTEND=noninteractive apt-get update -qq \
+			&& $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(X_TOOLS) \
+			|| echo "could not install $(X_TOOLS): tests/test_person.py will skip"; fi; fi
 	$(VENV)/bin/pytest
 
 bench: install

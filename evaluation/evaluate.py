@@ -6,29 +6,34 @@
 No human guidance; traffic density drawn per episode in [0.6, 0.8] of training; a blind spot in
 the camera; reset seeds from ``pipeline.protocol.evaluation_seeds``, disjoint from every training
 seed. Writes ``episodes.csv`` (one row per episode, with the smoothness the paper's histograms
-use) and ``metrics.json`` (per evaluation seed, and mean +- std across them).
+use) and ``metrics.json`` (per evaluation seed, and mean +- std across them); with ``--videos=n``,
+videos of the first n failed and the first n successful episodes into ``videos/``
+(``evaluation.visualize``).
 """
 
 from __future__ import annotations
 
 import csv
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import draccus
 import numpy as np
 
+from evaluation.visualize import SceneRecorder
+from pipeline.cli import one_line_errors
 from pipeline.policy_eval import evaluate_policy, metrics
 from pipeline.protocol import (
     TEST_BLIND_SPOT,
+    check_test_size,
     checkpoint_folder,
     evaluation_densities,
     evaluation_seeds,
     protocol_blind_spot,
 )
 from policies.checkpoint import load_policy
-from policies.ensemble import EnsembleActor
+from policies.device import resolve_device
 
 
 @dataclass
@@ -51,22 +56,27 @@ class EvaluateConfig:
     dead patch of the sensor) or none."""
     out: str = "outputs/eval/overtake-pta-bc"
     """Folder for episodes.csv and metrics.json."""
-    ensemble: list[str] = field(default_factory=list)
-    """Further checkpoints (``--ensemble='[a,b]'``) that drive with ``checkpoint`` as one
-    policy (``ensemble_reduce`` of their actions). Not in the paper; measured in the README
-    ("Evaluation")."""
-    ensemble_reduce: str = "mean"
-    """How an ensemble combines its members' actions: mean or median."""
+    videos: int = 0
+    """Write videos of the first n failed and the first n successful episodes into out/videos/."""
+    device: str = "auto"
+    """auto|cpu|cuda; auto = CUDA when available."""
 
 
 def evaluate(config: EvaluateConfig) -> dict:
+    check_test_size(config.episodes, config.seeds)
     blind_spot = protocol_blind_spot(config.blind_spot, config.density_low, config.density_high)
-    folders = [checkpoint_folder(c) for c in [config.checkpoint, *config.ensemble]]
-    actors = [load_policy(folder, scenario=config.scenario) for folder in folders]
-    actor = actors[0] if len(actors) == 1 else EnsembleActor(actors, config.ensemble_reduce)
+    if config.videos < 0:
+        raise ValueError(f"--videos must be 0 or more, got {config.videos}")
+    device = resolve_device(config.device)
+    actor = load_policy(
+        checkpoint_folder(config.checkpoint), scenario=config.scenario, device=device
+    )
     scenario = actor.config.scenario
+    recorder = SceneRecorder(Path(config.out) / "videos", config.videos) if config.videos else None
     rows, per_seed = [], []
     for seed in range(config.seeds):
+        if recorder is not None:
+            recorder.context = f"eval{seed}_"
         densities = evaluation_densities(
             seed, config.episodes, config.density_low, config.density_high
         )
@@ -76,9 +86,12 @@ def evaluate(config: EvaluateConfig) -> dict:
             evaluation_seeds(seed, config.episodes),
             densities=densities,
             blind_spot=blind_spot,
+            observer=recorder,
         )
         rows += [{"evaluation_seed": seed, **row} for row in seed_rows]
         per_seed.append({"evaluation_seed": seed, **metrics(seed_rows)})
+    if recorder is not None:
+        recorder.close()
     keys = ("success_rate", "collision_rate", "distance_mean", "smoothness_mean", "return_mean")
     across = {
         key: {
@@ -90,14 +103,13 @@ def evaluate(config: EvaluateConfig) -> dict:
     result = {
         "checkpoint": str(config.checkpoint),
         "scenario": scenario,
-        "policy": actor.config.kind if len(actors) == 1 else actor.kind,
-        "ensemble": [str(c) for c in config.ensemble],
-        "ensemble_reduce": config.ensemble_reduce if config.ensemble else None,
+        "policy": actor.config.kind,
         "guidance": "none",
         "protocol": asdict(config),
         "pooled": metrics(rows),
         "across_seeds": across,
         "per_seed": per_seed,
+        "videos": [] if recorder is None else [str(path) for path in recorder.paths],
     }
     write_results(Path(config.out), rows, result)
     return result
@@ -122,6 +134,7 @@ def read_episodes(folder: str | Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@one_line_errors
 def main() -> None:
     config = draccus.parse(config_class=EvaluateConfig)
     result = evaluate(config)

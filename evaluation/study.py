@@ -18,6 +18,7 @@ On a cluster every node needs the project installed at the same path and ``--roo
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
@@ -122,6 +123,10 @@ class StudyConfig:
     """Blind-spot modes tested besides the protocol's (default: the profile's; ``[]``: none)."""
     cpus: int | None = None
     """CPUs of the local Ray (default: all); ignored when RAY_ADDRESS names a cluster."""
+    device: str = "auto"
+    """Where each trial's networks run: auto (CUDA when available), cpu or cuda."""
+    progress_every: float = 60.0
+    """Seconds between the lines that show each running trial's progress."""
     report: bool = True
     """Write the report when every trial has finished."""
 
@@ -179,95 +184,138 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     return profile, root, datasets
 
 
-def plan(profile: Profile, root: Path, datasets: Path) -> list[Trial]:
+PYTHON = [sys.executable, "-m"]
+
+
+def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> list[Trial]:
     """Every trial of the study, each after the trials it needs."""
-    python = [sys.executable, "-m"]
     trials: list[Trial] = []
     for scenario in profile.scenarios:
         demos = datasets / f"{scenario}-demos"
-        record = Trial(
-            f"{scenario}/record",
-            root / scenario / "demos",
-            python
-            + [
-                "pipeline.record",
-                f"--scenario={scenario}",
-                "--guide=surrogate",
-                f"--episodes={profile.demos}",
-                f"--dataset={demos}",
-                "--seed=0",
-                *profile.traffic_options(scenario, "record"),
-            ],
-            clears=[demos, journal_dir(demos)],  # a partial recording would be appended to
-        )
+        record = _record_trial(profile, scenario, root, demos)
         trials.append(record)
         bc_needed = set(profile.baselines) | {
             PRETRAINED_BY[m] for m in profile.methods if m in PRETRAINED_BY
         }
-        for name in sorted(bc_needed):
-            folder = root / scenario / name
-            trials.append(
-                Trial(
-                    f"{scenario}/{name}",
-                    folder,
-                    python
-                    + [
-                        "pipeline.pretrain",
-                        f"--dataset={demos}",
-                        f"--policy={BC_POLICIES[name]}",
-                        f"--out={folder}",
-                        f"--steps={profile.bc_steps}",
-                        "--eval_episodes=0",
-                        "--seed=0",
-                        "--threads=1",
-                    ],
-                    needs=[record.name],
-                )
-            )
+        trials += [
+            _bc_trial(profile, scenario, name, root, demos, record.name, device)
+            for name in sorted(bc_needed)
+        ]
         tested = [(f"{scenario}/{name}", root / scenario / name) for name in profile.baselines]
         for method in profile.methods:
             for seed in profile.seeds:
-                folder = root / scenario / f"{method}-s{seed}"
-                command = python + [
-                    "pipeline.finetune",
-                    f"--scenario={scenario}",
-                    f"--method={method}",
-                    f"--dataset={datasets / f'{scenario}-{method}-s{seed}'}",
-                    f"--demonstrations={demos}",
-                    f"--episodes={profile.episodes}",
-                    f"--seed={seed}",
-                    f"--out={folder}",
-                    "--threads=1",
-                    *profile.traffic_options(scenario, "finetune"),
-                ]
-                needs = [record.name]
-                if method in PRETRAINED_BY:
-                    command.append(f"--init={root / scenario / PRETRAINED_BY[method]}")
-                    needs.append(f"{scenario}/{PRETRAINED_BY[method]}")
-                name = f"{scenario}/{method}-s{seed}"
-                trials.append(Trial(name, folder, command, needs, resumable=True))
-                tested.append((name, folder))
-        modes = [("test", TEST_BLIND_SPOT)]
-        modes += [(f"test-{m}", m) for m in profile.extra_blind_spots]
-        for name, folder in tested:
-            for subfolder, mode in modes:
-                trials.append(
-                    Trial(
-                        f"{name}/{subfolder}",
-                        folder / subfolder,
-                        python
-                        + [
-                            "evaluation.evaluate",
-                            f"--checkpoint={folder}",
-                            f"--episodes={profile.test_episodes}",
-                            f"--seeds={profile.test_seeds}",
-                            f"--blind_spot={mode}",
-                            f"--out={folder / subfolder}",
-                        ],
-                        needs=[name],
-                    )
-                )
+                trial = _rl_trial(profile, scenario, method, seed, root, datasets, device)
+                trials.append(trial)
+                tested.append((trial.name, trial.folder))
+        trials += [
+            trial
+            for name, folder in tested
+            for trial in _test_trials(profile, name, folder, device)
+        ]
     return trials
+
+
+def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> Trial:
+    command = PYTHON + [
+        "pipeline.record",
+        f"--scenario={scenario}",
+        "--guide=surrogate",
+        f"--episodes={profile.demos}",
+        f"--dataset={demos}",
+        "--seed=0",
+        *profile.traffic_options(scenario, "record"),
+    ]
+    # a partial recording would be appended to: start it over
+    return Trial(
+        f"{scenario}/record", root / scenario / "demos", command, clears=[demos, journal_dir(demos)]
+    )
+
+
+def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Trial:
+    folder = root / scenario / name
+    command = PYTHON + [
+        "pipeline.pretrain",
+        f"--dataset={demos}",
+        f"--policy={BC_POLICIES[name]}",
+        f"--out={folder}",
+        f"--steps={profile.bc_steps}",
+        "--eval_episodes=0",
+        "--seed=0",
+        "--threads=1",
+        f"--device={device}",
+    ]
+    return Trial(f"{scenario}/{name}", folder, command, needs=[record_name])
+
+
+def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
+    folder = root / scenario / f"{method}-s{seed}"
+    command = PYTHON + [
+        "pipeline.finetune",
+        f"--scenario={scenario}",
+        f"--method={method}",
+        f"--dataset={datasets / f'{scenario}-{method}-s{seed}'}",
+        f"--demonstrations={datasets / f'{scenario}-demos'}",
+        f"--episodes={profile.episodes}",
+        f"--seed={seed}",
+        f"--out={folder}",
+        "--threads=1",
+        f"--device={device}",
+        *profile.traffic_options(scenario, "finetune"),
+    ]
+    needs = [f"{scenario}/record"]
+    if method in PRETRAINED_BY:
+        command.append(f"--init={root / scenario / PRETRAINED_BY[method]}")
+        needs.append(f"{scenario}/{PRETRAINED_BY[method]}")
+    name = f"{scenario}/{method}-s{seed}"
+    return Trial(name, folder, command, needs, resumable=True)
+
+
+def _test_trials(profile: Profile, name: str, folder: Path, device: str) -> list[Trial]:
+    modes = [("test", TEST_BLIND_SPOT)]
+    modes += [(f"test-{m}", m) for m in profile.extra_blind_spots]
+    return [
+        Trial(
+            f"{name}/{subfolder}",
+            folder / subfolder,
+            PYTHON
+            + [
+                "evaluation.evaluate",
+                f"--checkpoint={folder}",
+                f"--episodes={profile.test_episodes}",
+                f"--seeds={profile.test_seeds}",
+                f"--blind_spot={mode}",
+                f"--out={folder / subfolder}",
+                f"--device={device}",
+            ],
+            needs=[name],
+        )
+        for subfolder, mode in modes
+    ]
+
+
+def trial_progress(trial: Trial) -> str:
+    """A running trial's progress: episodes done of the run and success so far (fine-tuning),
+    or that it runs (the other stages write their results at the end)."""
+    rows = trial.folder / "episodes.csv"
+    total = next((a.split("=", 1)[1] for a in trial.command if a.startswith("--episodes=")), "?")
+    if "pipeline.finetune" not in trial.command or not rows.exists():
+        return "running"
+    with rows.open(newline="") as f:
+        success = [r["success"] == "True" for r in csv.DictReader(f)]
+    rate = f", success so far {sum(success) / len(success):.0%}" if success else ""
+    return f"episode {len(success)}/{total}{rate}"
+
+
+def _print_running(trials: dict[str, Trial], log_root: Path, ended: set[str], since: float) -> None:
+    """One line per trial this study started (its log is newer than ``since``) and not ended."""
+    logs = {name: log_root / f"{name}.log" for name in trials}
+    running = [
+        t
+        for name, t in trials.items()
+        if name not in ended and logs[name].exists() and logs[name].stat().st_mtime >= since
+    ]
+    for trial in running:
+        print(f"  running {trial.name}: {trial_progress(trial)}", flush=True)
 
 
 def run_trial(trial: Trial, log_root: Path) -> dict:
@@ -303,7 +351,7 @@ def study(config: StudyConfig) -> dict:
     import ray
 
     profile, root, datasets = resolve(config)
-    trials = plan(profile, root, datasets)
+    trials = plan(profile, root, datasets, config.device)
     root.mkdir(parents=True, exist_ok=True)
     (root / "study.json").write_text(
         json.dumps({"profile": config.profile, "settings": asdict(profile)}, indent=2) + "\n"
@@ -332,8 +380,12 @@ def study(config: StudyConfig) -> dict:
         f"{len(pending)} to run on Ray ({ray.cluster_resources().get('CPU', 0):.0f} CPUs)",
         flush=True,
     )
+    by_name, started = {t.name: t for t in trials}, time.time()
     while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
+        ready, pending = ray.wait(pending, num_returns=1, timeout=config.progress_every)
+        if not ready:
+            _print_running(by_name, root / "logs", set(finished) | set(failed), started)
+            continue
         name = names[id(ready[0])]
         try:
             ray.get(ready[0])

@@ -19,6 +19,8 @@ class PolicyAgent:
         self, actor: torch.nn.Module, noise_std: float = 0.0, rng: np.random.Generator | None = None
     ) -> None:
         self.actor, self.noise_std = actor, noise_std
+        # where the actor's weights are (an actor without weights runs on the CPU)
+        self.device = next(actor.parameters(), torch.empty(0)).device
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.frames = FrameStacker()
         self.last_state: np.ndarray | None = None
@@ -29,7 +31,8 @@ class PolicyAgent:
     @torch.inference_mode()
     def __call__(self, observation: dict) -> np.ndarray:
         self.last_state = self.frames(observation["image"])
-        action = self.actor(torch.from_numpy(self.last_state)[None]).numpy()[0]
+        state = torch.from_numpy(self.last_state)[None].to(self.device)
+        action = self.actor(state).cpu().numpy()[0]
         if self.noise_std > 0:
             action = action + self.rng.normal(0.0, self.noise_std, size=action.shape)
         return np.clip(action, -1.0, 1.0).astype(np.float32)

@@ -13,14 +13,19 @@ from __future__ import annotations
 
 import json
 import shutil
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+import datasets
 from pipeline.faults import kill_point
 from scenarios.base import STATE_FIELDS
+
+# lerobot's statistics histogram booleans: a RuntimeWarning per saved episode, for nothing.
+warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
 
 META_FILES = ("info.json", "stats.json", "tasks.parquet")
 BACKUP = ".last_good"
@@ -218,6 +223,9 @@ def append_episodes(
         dataset = LeRobotDataset.create(
             repo_id, fps, features=features, root=root, use_videos=False
         )
+    # lerobot maps each saved episode through ``datasets`` (a progress bar each), and turns the
+    # bars back on after loading a dataset: off again here, where the episodes are saved
+    datasets.disable_progress_bars()
     for frames in episodes:
         for frame in frames:
             dataset.add_frame(frame.as_lerobot(task))

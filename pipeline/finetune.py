@@ -48,7 +48,7 @@ from pipeline.protocol import check_training_seed, checkpoint_folder
 from pipeline.replay import ReplayBuffer
 from pipeline.rollout import run_episode
 from pipeline.session import make_guide, make_training_env, write_card
-from pipeline.writer import EpisodeWriter, wait_for_writer
+from pipeline.writer import EpisodeWriter, journal_dir
 from policies.checkpoint import CheckpointError, load_policy, load_training_state, save_pretrained
 from policies.config import PolicyConfig
 from policies.cpu import keep_freed_memory
@@ -303,9 +303,9 @@ def check_destination(config: FinetuneConfig, run_id: str) -> None:
     out, dataset = Path(config.out), Path(config.dataset)
     if not config.resume and ((out / CHECKPOINT).exists() or (out / "episodes.csv").exists()):
         raise FileExistsError(f"{out} holds a run already: pass --resume=true or another --out")
-    if not dataset.exists():
+    if not dataset.exists() and not journal_dir(dataset).exists():
         return
-    wait_for_writer(dataset)
+    _flush_journal(config)  # a killed run's last episodes, and its dataset repaired
     summaries = episode_summaries(dataset)
     if not config.resume and any(s.get("run") == run_id for s in summaries):
         raise FileExistsError(
@@ -561,7 +561,6 @@ def _resume(config, learner, buffer, penalty, run_id, rng) -> Progress:
         learner.load_state_dict(state["learner"])
         rng.bit_generator.state = state["rng"]
     dataset = Path(config.dataset)
-    wait_for_writer(dataset)
     ours = [
         s for s in episode_summaries(dataset) if s.get("run") == run_id
     ]  # what this run appended
@@ -576,6 +575,17 @@ def _resume(config, learner, buffer, penalty, run_id, rng) -> Progress:
     done = max([checkpointed, *[s["run_episode"] + 1 for s in ours]])
     _repair_rows(out / "episodes.csv", ours, data, done, penalty)
     return Progress(done, steps)
+
+
+def _flush_journal(config: FinetuneConfig) -> None:
+    """Write into the dataset the episodes a kill left in its journal, so that they are counted
+    (and refill the replay) like the others rather than driven again."""
+    dataset = Path(config.dataset)
+    env = make_training_env(config.scenario, config.density)
+    base = env.unwrapped
+    fps, features = base.config["policy_frequency"], features_for(base.ACTION_NAME)
+    EpisodeWriter(dataset, f"local/{dataset.name}", fps, features, base.TASK).close()
+    env.close()
 
 
 def _last_checkpoint(out: Path) -> dict | None:

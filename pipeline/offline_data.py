@@ -73,7 +73,7 @@ def load_transitions(root: Path, repo_id: str | None = None) -> Transitions:
     if "complementary_info.is_intervention" not in dataset.meta.features:
         raise ValueError(f"{root} was not recorded by pta-rlhg: no intervention flags")
     table = dataset.hf_dataset.with_format("numpy")
-    images = _decode_images(dataset.hf_dataset.data.column("observation.image"))
+    images = decode_images(dataset.hf_dataset.data.column("observation.image"))
     episode = np.asarray(table["episode_index"]).reshape(-1).astype(np.int64)
     order = np.lexsort((np.asarray(table["frame_index"]).reshape(-1), episode))
     images, episode = images[order], episode[order]
@@ -123,7 +123,7 @@ def assemble(images, episode, action, reward, done, is_intervention, policy_acti
     )
 
 
-def _decode_images(column) -> np.ndarray:
+def decode_images(column) -> np.ndarray:
     """The image column's PNG bytes -> (N, H, W, 3) uint8 RGB. OpenCV decodes about 8x faster
     than going through ``datasets``' PIL decoding."""
     images = []

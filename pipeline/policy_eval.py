@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import statistics
 from collections.abc import Callable
+from typing import Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -11,6 +12,7 @@ import torch
 from tqdm import tqdm
 
 from pipeline.agent import PolicyAgent
+from pipeline.dataset import Frame
 from pipeline.rollout import run_episode
 from scenarios import ENV_IDS
 from scenarios.base import STATE_FIELDS
@@ -22,6 +24,32 @@ SMOOTHNESS_FIELD = {"overtake": "lateral_acceleration", "left_turn": "longitudin
 """The acceleration whose mean absolute value measures smoothness (the paper's last figure)."""
 
 
+class EpisodeObserver(Protocol):
+    """Watches unguided episodes (``evaluation.visualize.SceneRecorder`` films them). It must not
+    act on the environment: the episodes are the same with and without it."""
+
+    def step(self, env: gym.Env) -> None:
+        """Before each action, the environment showing the observation the agent gets."""
+
+    def episode(self, row: dict, frames: list[Frame], env: gym.Env) -> object:
+        """After each episode (the environment in its final state), with its row and frames."""
+
+
+class _Observed:
+    """An agent that lets ``observer`` see the environment before each of its actions."""
+
+    def __init__(self, agent: Callable, env: gym.Env, observer: EpisodeObserver) -> None:
+        self.agent, self.env, self.observer = agent, env, observer
+
+    def reset(self) -> None:
+        if hasattr(self.agent, "reset"):
+            self.agent.reset()
+
+    def __call__(self, observation: dict) -> np.ndarray:
+        self.observer.step(self.env)
+        return self.agent(observation)
+
+
 def evaluate_policy(
     actor: torch.nn.Module,
     scenario: str,
@@ -29,10 +57,13 @@ def evaluate_policy(
     densities: list[float] | None = None,
     blind_spot: bool | str = False,
     progress: bool = True,
+    observer: EpisodeObserver | None = None,
 ) -> list[dict]:
     """One row per episode of ``actor``: outcome, survival distance, return and smoothness."""
     agent = PolicyAgent(actor.eval())
-    return drive_unguided(lambda env: agent, scenario, seeds, densities, blind_spot, progress)
+    return drive_unguided(
+        lambda env: agent, scenario, seeds, densities, blind_spot, progress, observer=observer
+    )
 
 
 def drive_unguided(
@@ -43,9 +74,11 @@ def drive_unguided(
     blind_spot: bool | str = False,
     progress: bool = True,
     desc: str | None = None,
+    observer: EpisodeObserver | None = None,
 ) -> list[dict]:
     """One row per episode driven by ``make_agent(env)`` without guidance (a policy, or a
-    scripted driver that reads the environment): outcome, distance, return and smoothness."""
+    scripted driver that reads the environment): outcome, distance, return and smoothness.
+    ``observer`` (None: nothing is called) sees every step and every finished episode."""
     densities = densities or [1.0] * len(seeds)
     if len(densities) != len(seeds):
         raise ValueError("one density per seed")
@@ -60,7 +93,10 @@ def drive_unguided(
         key = round(float(density), 6)
         if key not in envs:
             envs[key] = gym.make(ENV_IDS[scenario], density=key, blind_spot=blind_spot)
-        frames, summary = run_episode(envs[key], None, k, seed, agent=make_agent(envs[key]))
+        agent = make_agent(envs[key])
+        if observer is not None:
+            agent = _Observed(agent, envs[key], observer)
+        frames, summary = run_episode(envs[key], None, k, seed, agent=agent)
         rows.append(
             {
                 "seed": seed,
@@ -75,6 +111,8 @@ def drive_unguided(
                 "smoothness": float(np.mean([abs(f.state[field]) for f in frames])),
             }
         )
+        if observer is not None:
+            observer.episode(rows[-1], frames, envs[key])
         bar.set_postfix(success=f"{np.mean([r['success'] for r in rows]):.0%}")
     for env in envs.values():
         env.close()

@@ -214,8 +214,8 @@ def _fit(actor, train: Transitions, val: Transitions, config: PretrainConfig, ou
     }
 
 
-def _percent(fraction: float | None) -> str:
-    return "n/a" if fraction is None else f"{fraction:.0%}"
+def _fraction(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
 
 
 @one_line_errors
@@ -225,7 +225,7 @@ def main() -> None:
     line = (
         f"{config.policy} behaviour cloning on {result['train_frames']} frames: "
         f"validation loss {result['kept_validation_loss']:.4f}, held-out variance explained "
-        f"{_percent(result['validation_explained_variance'])}"
+        f"{_fraction(result['validation_explained_variance'])}"
     )
     if "evaluation" in result:
         e = result["evaluation"]

@@ -33,6 +33,12 @@ def evaluation_seeds(seed: int, episodes: int) -> list[int]:
     return [TEST_SEED_BASE + seed * SEEDS_PER_RUN + k for k in range(episodes)]
 
 
+def check_test_size(episodes: int, seeds: int) -> None:
+    """A test needs at least one episode per evaluation seed and one seed."""
+    if episodes < 1 or seeds < 1:
+        raise ValueError(f"a test needs --episodes >= 1 and --seeds >= 1, got {episodes}, {seeds}")
+
+
 def evaluation_densities(seed: int, episodes: int, low: float, high: float) -> list[float]:
     """The traffic density of each episode of evaluation seed ``seed``, uniform in [low, high]."""
     return [float(d) for d in np.random.default_rng(seed).uniform(low, high, size=episodes)]
@@ -68,6 +74,8 @@ def scenario_of_task(task: str) -> str:
 def checkpoint_folder(path: str | Path) -> str:
     """A run folder (``outputs/...``) stands for its ``pretrained_model/`` checkpoint; anything
     else (a checkpoint folder, a Hub id) is returned as it is."""
+    if not str(path).strip():
+        raise ValueError("no checkpoint given: pass CHECKPOINT=<run folder> (--checkpoint=...)")
     local = Path(path)
     if (local / "pretrained_model" / "config.json").exists():
         return str(local / "pretrained_model")

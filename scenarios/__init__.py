@@ -3,9 +3,15 @@
 ``import scenarios`` registers ``pta/Overtake-v0`` and ``pta/LeftTurn-v0``.
 """
 
+import os
+import tempfile
+
 from gymnasium.envs.registration import register, registry
 
 from scenarios.state import FrameStacker, policy_state, to_grayscale
+
+# SDL (highway-env's renderer) complains on every start when the variable is unset.
+os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.gettempdir())
 
 ENV_IDS = {"overtake": "pta/Overtake-v0", "left_turn": "pta/LeftTurn-v0"}
 """Scenario short names (command line, datasets) -> gymnasium ids."""

@@ -19,6 +19,8 @@ CONFIGS = [
     ("evaluation.intervention_probe", "ProbeConfig"),
     ("evaluation.traffic_breakdown", "BreakdownConfig"),
     ("evaluation.perception_bound", "PerceptionBoundConfig"),
+    ("evaluation.failure_overlap", "OverlapConfig"),
+    ("evaluation.visualize", "VisualizeConfig"),
     ("scenarios.drive", "DriveConfig"),
 ]
 

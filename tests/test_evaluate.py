@@ -75,68 +75,58 @@ def test_a_policy_that_never_steers_ends_at_the_wrong_destination(tmp_path):
         assert all(r["wrong_destination"] == "True" for r in csv.DictReader(f))
 
 
-def test_an_ensemble_of_one_policy_twice_drives_as_that_policy(tmp_path):
-    save_pretrained(make_actor(PolicyConfig(kind="pta")), tmp_path / "run")
-    single = evaluate(
-        EvaluateConfig(
-            checkpoint=str(tmp_path / "run"), episodes=2, seeds=1, out=str(tmp_path / "a")
-        )
-    )
-    twice = evaluate(
-        EvaluateConfig(
-            checkpoint=str(tmp_path / "run"),
-            ensemble=[str(tmp_path / "run")],
-            episodes=2,
-            seeds=1,
-            out=str(tmp_path / "b"),
-        )
-    )
-    assert twice["policy"] == "mean of pta+pta" and single["policy"] == "pta"
-    assert twice["pooled"] == single["pooled"]
-    assert (tmp_path / "a" / "episodes.csv").read_text() == (
-        tmp_path / "b" / "episodes.csv"
-    ).read_text()
+def test_videos_film_test_episodes_without_changing_them(tmp_path, one_thread):
+    """VIDEOS=1: the first failed and the first successful episode (if any), filmed from the live
+    simulator; episodes.csv is byte for byte the one of the same run without videos."""
+    import cv2
 
+    from evaluation.visualize import END_FRAMES, FRAME_H, FRAME_W
 
-def test_an_ensemble_across_scenarios_is_refused(tmp_path):
-    save_pretrained(make_actor(PolicyConfig(kind="cnn")), tmp_path / "overtake")
-    save_pretrained(make_actor(PolicyConfig(kind="cnn", scenario="left_turn")), tmp_path / "turn")
-    with pytest.raises(ValueError, match="cannot average a left_turn actor"):
-        evaluate(
+    save_pretrained(make_actor(PolicyConfig(kind="cnn")), tmp_path / "run")
+    runs = {}
+    for videos in (0, 1):
+        out = tmp_path / f"videos{videos}"
+        runs[videos] = evaluate(
             EvaluateConfig(
-                checkpoint=str(tmp_path / "overtake"),
-                ensemble=[str(tmp_path / "turn")],
-                episodes=1,
-                seeds=1,
-                out=str(tmp_path / "eval"),
-            )
-        )
-
-
-def test_a_median_ensemble_follows_the_majority(tmp_path):
-    """Two members hold the lane, one steers hard left: the median holds the lane, the mean not."""
-    import torch
-
-    for name, bias in (("still", 0.0), ("left", -5.0)):
-        actor = make_actor(PolicyConfig(kind="cnn"))
-        with torch.no_grad():
-            actor.decoder[-1].weight.zero_()
-            actor.decoder[-1].bias.fill_(bias)
-        save_pretrained(actor, tmp_path / name)
-
-    def run(reduce: str, out: str) -> dict:
-        return evaluate(
-            EvaluateConfig(
-                checkpoint=str(tmp_path / "still"),
-                ensemble=[str(tmp_path / "still"), str(tmp_path / "left")],
-                ensemble_reduce=reduce,
+                checkpoint=str(tmp_path / "run"),
                 episodes=2,
                 seeds=1,
-                out=str(tmp_path / out),
+                out=str(out),
+                videos=videos,
+                device="cpu",
             )
         )
+    plain, filmed = tmp_path / "videos0", tmp_path / "videos1"
+    assert (plain / "episodes.csv").read_text() == (filmed / "episodes.csv").read_text()
+    assert not (plain / "videos").exists() and runs[0]["videos"] == []
+    with (filmed / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    expected = []
+    for kind, wanted in (("failed", "False"), ("success", "True")):
+        first = next((r for r in rows if r["success"] == wanted), None)
+        if first is not None:
+            expected.append((f"{kind}_00_eval0_seed{first['seed']}.mp4", int(first["steps"])))
+    assert sorted(p.name for p in (filmed / "videos").glob("*.mp4")) == sorted(
+        name for name, _ in expected
+    )
+    for name, steps in expected:
+        capture = cv2.VideoCapture(str(filmed / "videos" / name))
+        assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == steps + END_FRAMES
+        ok, frame = capture.read()
+        assert ok and frame.shape == (FRAME_H, FRAME_W, 3)
+        assert (filmed / "videos" / name).with_suffix(".png").exists()
 
-    median = run("median", "median")
-    assert median["policy"] == "median of cnn+cnn+cnn"
-    assert median["pooled"]["wrong_destination_rate"] == 1.0  # drove as "still" does
-    assert run("mean", "mean")["pooled"]["wrong_destination_rate"] < 1.0
+
+def test_an_unknown_device_is_refused_before_anything_runs(tmp_path):
+    save_pretrained(make_actor(PolicyConfig(kind="cnn")), tmp_path / "run")
+    with pytest.raises(ValueError, match="--device must be one of"):
+        evaluate(
+            EvaluateConfig(
+                checkpoint=str(tmp_path / "run"),
+                episodes=1,
+                seeds=1,
+                out=str(tmp_path / "e"),
+                device="tpu",
+            )
+        )
+    assert not (tmp_path / "e").exists()

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -221,3 +222,37 @@ def test_updates_per_step_multiplies_the_gradient_updates_per_episode(setup, tmp
     assert counts[3][1] == 3 * counts[1][1] == 3 * counts[1][0]
     with pytest.raises(ValueError, match="updates_per_step"):
         finetune(FinetuneConfig(init=inits["pta"], out=str(tmp_path / "x"), updates_per_step=0))
+
+
+def test_the_readme_example_leaves_the_demonstrations_unchanged(setup, tmp_path, monkeypatch):
+    """make finetune ... DEMOS=<demos> without DATASET: the run writes a dataset of its own."""
+    _, demos, inits = setup
+    before = {p: p.read_bytes() for p in sorted(demos.rglob("*")) if p.is_file()}
+    monkeypatch.chdir(tmp_path)
+    result = finetune(
+        FinetuneConfig(
+            init=inits["pta"],
+            demonstrations=str(demos),
+            out=str(tmp_path / "run"),
+            episodes=2,
+            unguided_episodes=0,
+            **SMALL,
+        )
+    )
+    assert {p: p.read_bytes() for p in sorted(demos.rglob("*")) if p.is_file()} == before
+    assert dataset_episodes(tmp_path / "datasets" / "overtake-pta-rlhg-s0") == 2
+    # guided throughout: the final window is the run's last fifth, not an empty mean
+    assert result["final_window"] == 1 and result["final_window_guided"]
+    assert result["final_success_rate"] in (0.0, 1.0)
+
+
+def test_a_run_pointed_at_its_demonstrations_is_refused_unless_asked(setup, tmp_path):
+    _, demos, inits = setup
+    copy = tmp_path / "demos"
+    shutil.copytree(demos, copy)
+    options = dict(init=inits["pta"], dataset=str(copy), demonstrations=str(copy), episodes=1)
+    with pytest.raises(ValueError, match="holds 2 demonstrations.*--append_to_demos=true"):
+        finetune(FinetuneConfig(out=str(tmp_path / "refused"), **options, **SMALL))
+    assert dataset_episodes(copy) == 2 and not (tmp_path / "refused").exists()
+    finetune(FinetuneConfig(out=str(tmp_path / "asked"), append_to_demos=True, **options, **SMALL))
+    assert dataset_episodes(copy) == 3
