@@ -274,98 +274,114 @@ def figures(runs: list[Run], out: Path, config: ReportConfig) -> dict[str, list[
         by_method: dict[str, list[Run]] = defaultdict(list)
         for run in here:
             by_method[run.method].append(run)
-        methods = _ordered(by_method)
-        if methods:
-            for key, label in (("return", "episode reward"), ("distance", "distance (m)")):
-                fig, ax = plt.subplots(figsize=(6, 3.6))
-                for method in methods:
-                    mean, std = _series(by_method[method], key, config.smooth)
-                    x = np.arange(len(mean))
-                    ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
-                    ax.fill_between(x, mean - std, mean + std, alpha=0.2)
-                tail = _unguided_from(here)
-                if tail is not None:
-                    ax.axvline(tail, color="grey", linestyle="--", linewidth=1)
-                    ax.text(tail, ax.get_ylim()[1], " guidance off", va="top", fontsize=7)
-                made[scenario].append(
-                    _finish(
-                        fig,
-                        ax,
-                        out / f"{scenario}-training-{key}.png",
-                        xlabel="episode",
-                        ylabel=label,
-                        title=f"{scenario}: training {label}",
-                    )
-                )
-
-            fig, (box, bars) = plt.subplots(1, 2, figsize=(9, 3.6))
-
-            def pooled(method: str, key: str, by_method=by_method) -> list[float]:
-                return sum((_final(r, key, config.final_episodes) for r in by_method[method]), [])
-
-            rewards = [pooled(m, "return") for m in methods]
-            box.boxplot(rewards)
-            box.set_xticks(range(1, len(methods) + 1), [METHOD_NAMES.get(m, m) for m in methods])
-            box.set(ylabel="episode reward", title="final episodes: reward")
-            distances = [np.mean(pooled(m, "distance")) for m in methods]
-            spread = [np.std(pooled(m, "distance")) for m in methods]
-            bars.bar(range(len(methods)), distances, yerr=spread, capsize=3)
-            bars.set_xticks(range(len(methods)), [METHOD_NAMES.get(m, m) for m in methods])
-            bars.set(ylabel="distance (m)", title="final episodes: distance")
-            for ax in (box, bars):
-                ax.tick_params(axis="x", labelrotation=45, labelsize=7)
-            name = f"{scenario}-final-episodes.png"
-            _save(fig, out / name)
-            made[scenario].append(name)
-
-            guided = [m for m in methods if any(r.guide != "none" for r in by_method[m])]
-            if guided:
-                fig, ax = plt.subplots(figsize=(6, 3.6))
-                for method in guided:
-                    mean, std = _series(
-                        by_method[method], "interventions", config.smooth, guided_only=True
-                    )
-                    x = np.arange(len(mean))
-                    ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
-                    ax.fill_between(x, mean - std, mean + std, alpha=0.2)
-                made[scenario].append(
-                    _finish(
-                        fig,
-                        ax,
-                        out / f"{scenario}-interventions.png",
-                        xlabel="guided episode",
-                        ylabel="interventions per episode",
-                        title=f"{scenario}: intervention frequency (guided episodes)",
-                    )
-                )
-
+        if _ordered(by_method):
+            made[scenario] += _training_curves(scenario, here, by_method, out, config)
+            made[scenario].append(_final_episodes(scenario, by_method, out, config))
+            made[scenario] += _intervention_curve(scenario, by_method, out, config)
         tested = [r for r in runs if r.scenario == scenario and r.tests]
         if tested:
-            fig, ax = plt.subplots(figsize=(6, 3.6))
-            tested_methods: dict[str, list[float]] = defaultdict(list)
-            for run in tested:
-                for test in run.tests:
-                    tested_methods[run.method] += _smoothness(Path(test["folder"]))
-            for method in _ordered(tested_methods):
-                ax.hist(
-                    tested_methods[method],
-                    bins=20,
-                    histtype="step",
-                    density=True,
-                    label=METHOD_NAMES.get(method, method),
-                )
-            axis = "lateral" if scenario == "overtake" else "longitudinal"
-            made[scenario].append(
-                _finish(
-                    fig,
-                    ax,
-                    out / f"{scenario}-smoothness.png",
-                    xlabel=f"mean |{axis} acceleration| per test episode (m/s²)",
-                    ylabel="frequency density",
-                    title=f"{scenario}: driving smoothness (test)",
-                )
-            )
+            made[scenario].append(_smoothness_histogram(scenario, tested, out))
     return dict(made)
+
+
+def _training_curves(scenario, here, by_method, out: Path, config: ReportConfig) -> list[str]:
+    """Fig. 5-6: training reward and distance, mean and seed band per method."""
+    names = []
+    for key, label in (("return", "episode reward"), ("distance", "distance (m)")):
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        for method in _ordered(by_method):
+            mean, std = _series(by_method[method], key, config.smooth)
+            x = np.arange(len(mean))
+            ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
+            ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+        tail = _unguided_from(here)
+        if tail is not None:
+            ax.axvline(tail, color="grey", linestyle="--", linewidth=1)
+            ax.text(tail, ax.get_ylim()[1], " guidance off", va="top", fontsize=7)
+        names.append(
+            _finish(
+                fig,
+                ax,
+                out / f"{scenario}-training-{key}.png",
+                xlabel="episode",
+                ylabel=label,
+                title=f"{scenario}: training {label}",
+            )
+        )
+    return names
+
+
+def _final_episodes(scenario, by_method, out: Path, config: ReportConfig) -> str:
+    """The final episodes' reward box plot and distance bars per method."""
+    methods = _ordered(by_method)
+    fig, (box, bars) = plt.subplots(1, 2, figsize=(9, 3.6))
+
+    def pooled(method: str, key: str) -> list[float]:
+        return sum((_final(r, key, config.final_episodes) for r in by_method[method]), [])
+
+    rewards = [pooled(m, "return") for m in methods]
+    box.boxplot(rewards)
+    box.set_xticks(range(1, len(methods) + 1), [METHOD_NAMES.get(m, m) for m in methods])
+    box.set(ylabel="episode reward", title="final episodes: reward")
+    distances = [np.mean(pooled(m, "distance")) for m in methods]
+    spread = [np.std(pooled(m, "distance")) for m in methods]
+    bars.bar(range(len(methods)), distances, yerr=spread, capsize=3)
+    bars.set_xticks(range(len(methods)), [METHOD_NAMES.get(m, m) for m in methods])
+    bars.set(ylabel="distance (m)", title="final episodes: distance")
+    for ax in (box, bars):
+        ax.tick_params(axis="x", labelrotation=45, labelsize=7)
+    name = f"{scenario}-final-episodes.png"
+    _save(fig, out / name)
+    return name
+
+
+def _intervention_curve(scenario, by_method, out: Path, config: ReportConfig) -> list[str]:
+    """Fig. 7: interventions per guided episode of the guided methods (none without them)."""
+    guided = [m for m in _ordered(by_method) if any(r.guide != "none" for r in by_method[m])]
+    if not guided:
+        return []
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for method in guided:
+        mean, std = _series(by_method[method], "interventions", config.smooth, guided_only=True)
+        x = np.arange(len(mean))
+        ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
+        ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+    return [
+        _finish(
+            fig,
+            ax,
+            out / f"{scenario}-interventions.png",
+            xlabel="guided episode",
+            ylabel="interventions per episode",
+            title=f"{scenario}: intervention frequency (guided episodes)",
+        )
+    ]
+
+
+def _smoothness_histogram(scenario, tested: list[Run], out: Path) -> str:
+    """Fig. 8: the test episodes' mean |acceleration| per method."""
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    tested_methods: dict[str, list[float]] = defaultdict(list)
+    for run in tested:
+        for test in run.tests:
+            tested_methods[run.method] += _smoothness(Path(test["folder"]))
+    for method in _ordered(tested_methods):
+        ax.hist(
+            tested_methods[method],
+            bins=20,
+            histtype="step",
+            density=True,
+            label=METHOD_NAMES.get(method, method),
+        )
+    axis = "lateral" if scenario == "overtake" else "longitudinal"
+    return _finish(
+        fig,
+        ax,
+        out / f"{scenario}-smoothness.png",
+        xlabel=f"mean |{axis} acceleration| per test episode (m/s²)",
+        ylabel="frequency density",
+        title=f"{scenario}: driving smoothness (test)",
+    )
 
 
 def _smoothness(folder: Path) -> list[float]:
