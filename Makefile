@@ -9,6 +9,7 @@ EPISODES ?= 50
 SEED ?= 0
 SCENARIO ?= overtake
 DRIVER ?= expert
+DEVICE ?= auto
 
 .PHONY: install demo test lint bench drive scenario-table record mcap-summary push pull clean \
 	pretrain finetune evaluate reproduce report expert-demo
@@ -24,13 +25,13 @@ $(STAMP): pyproject.toml
 ## The main job: the quick end-to-end pipeline on Overtake (record demonstrations with the
 ## surrogate human, pretrain PTA, fine-tune with PTA-RLHG, test protocol, report), on a local Ray.
 demo: install
-	$(PY) -m evaluation.study --profile=demo
+	$(PY) -m evaluation.study --profile=demo --device=$(DEVICE)
 
 ## The whole study as a resumable Ray sweep (RAY_ADDRESS=... for a cluster):
 ## make reproduce PROFILE=quick|paper
 PROFILE ?= quick
 reproduce: install
-	$(PY) -m evaluation.study --profile=$(PROFILE)
+	$(PY) -m evaluation.study --profile=$(PROFILE) --device=$(DEVICE)
 
 ## Table II and the paper's figures from the runs under RUNS:
 ## make report RUNS=outputs/study-quick OUT=reports/study-quick
@@ -64,7 +65,7 @@ POLICY ?= pta
 STEPS ?= 4000
 OUT ?= outputs/$(SCENARIO)/$(POLICY)-bc
 pretrain: install
-	$(PY) -m pipeline.pretrain --dataset=$(DATASET) --policy=$(POLICY) --out=$(OUT) --steps=$(STEPS) --seed=$(SEED)
+	$(PY) -m pipeline.pretrain --dataset=$(DATASET) --policy=$(POLICY) --out=$(OUT) --steps=$(STEPS) --seed=$(SEED) --device=$(DEVICE)
 
 ## Online fine-tuning. DEMOS: the demonstrations the method preloads (read only); the run's
 ## episodes go to a dataset of its own (DATASET, default datasets/<scenario>-<method>-s<seed>;
@@ -75,7 +76,6 @@ INIT ?=
 RESUME ?= 0
 DEMOS ?= datasets/$(SCENARIO)-demos
 APPEND_TO_DEMOS ?= 0
-DEVICE ?= auto
 FT_EPISODES ?= $(if $(filter command line,$(origin EPISODES)),$(EPISODES),500)
 FT_GUIDE = $(if $(filter g29,$(GUIDE)),--guide=gamepad --gamepad_profile=g29,--guide=$(GUIDE))
 finetune: install
@@ -92,7 +92,7 @@ SEEDS ?= 3
 BLIND_SPOT ?= road_users
 VIDEOS ?= 0
 evaluate: install
-	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) --blind_spot=$(BLIND_SPOT) --videos=$(VIDEOS) \
+	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) --blind_spot=$(BLIND_SPOT) --videos=$(VIDEOS) --device=$(DEVICE) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/eval/$(notdir $(CHECKPOINT)))
 
 ## Watch a dataset's episodes: an MP4 and a PNG per episode (docs/videos.md); EPISODE empty: all.
@@ -133,7 +133,8 @@ test: lint
 bench: install
 	$(PY) -m evaluation.bench
 
-## The README's scenario table: expert, zero and random drivers on both scenarios.
+## The scenario table of docs/scenarios.md ("Drivers on both scenarios"): expert, zero and
+## random drivers on both scenarios.
 scenario-table: install
 	$(PY) -m evaluation.scenario_table --episodes=$(EPISODES) --seed=$(SEED)
 

@@ -89,8 +89,8 @@ PROFILES = {
                     baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5),
 }  # fmt: skip
 """``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
-end-to-end pipeline on Overtake (``make demo``), on varied training traffic (README,
-"Varied training traffic")."""
+end-to-end pipeline on Overtake (``make demo``), on varied training traffic (docs/experiments.md,
+"varied training traffic" and "varied density in fine-tuning")."""
 
 
 @dataclass

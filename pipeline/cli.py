@@ -13,9 +13,17 @@ import os
 import sys
 from collections.abc import Callable
 
+from pipeline.dataset import DatasetError
 from policies.checkpoint import CheckpointError
 
-USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, CheckpointError)
+USER_ERRORS = (
+    ValueError,
+    FileNotFoundError,
+    FileExistsError,
+    NotADirectoryError,
+    CheckpointError,
+    DatasetError,
+)
 
 
 def one_line_errors(main: Callable[[], None]) -> Callable[[], None]:

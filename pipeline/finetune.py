@@ -1,11 +1,12 @@
 """Stage 2: online fine-tuning with TD3 and human guidance (RLHG, Eq. 7-17, Algorithm 1).
 
     python -m pipeline.finetune --scenario=overtake --method=pta-rlhg \
-        --init=outputs/overtake/pta-bc --dataset=datasets/overtake-demos --episodes=500 \
+        --init=outputs/overtake/pta-bc --demonstrations=datasets/overtake-demos --episodes=500 \
         --seed=0 --out=outputs/overtake/pta-rlhg-s0
 
 Each episode: the actor drives with exploration noise, the guide (the surrogate human unless a
-person drives) may take over (Eq. 13), the episode is appended to the LeRobot dataset (and the
+person drives) may take over (Eq. 13), the episode is appended to the run's own LeRobot dataset
+(``--dataset``, never the demonstrations unless asked: ``--append_to_demos``; and the
 MCAP log), its transitions enter the replay buffer with the intervention penalty of Eq. 16, and
 the learner makes one TD3 update per step driven (after the episode rather than between steps,
 so driving and learning are timed apart; the count of updates is Algorithm 1's). The last 100
