@@ -10,6 +10,7 @@ SEED ?= 0
 SCENARIO ?= overtake
 DRIVER ?= expert
 DEVICE ?= auto
+REALTIME ?= 1
 
 .PHONY: install demo test lint bench drive scenario-table record mcap-summary push pull clean \
 	pretrain finetune evaluate reproduce report expert-demo
@@ -53,7 +54,7 @@ drive: install
 GUIDE ?= surrogate
 DATASET ?= datasets/$(SCENARIO)-demos
 record: install
-	$(PY) -m pipeline.record --scenario=$(SCENARIO) --guide=$(GUIDE) --episodes=$(EPISODES) --dataset=$(DATASET) --seed=$(SEED)
+	$(PY) -m pipeline.record --scenario=$(SCENARIO) --guide=$(GUIDE) --episodes=$(EPISODES) --dataset=$(DATASET) --seed=$(SEED) --realtime_factor=$(REALTIME)
 
 ## Summarise an MCAP recording log: make mcap-summary LOG=datasets/overtake-demos/logs/<run>.mcap
 mcap-summary: install
@@ -77,11 +78,10 @@ RESUME ?= 0
 DEMOS ?= datasets/$(SCENARIO)-demos
 APPEND_TO_DEMOS ?= 0
 FT_EPISODES ?= $(if $(filter command line,$(origin EPISODES)),$(EPISODES),500)
-FT_GUIDE = $(if $(filter g29,$(GUIDE)),--guide=gamepad --gamepad_profile=g29,--guide=$(GUIDE))
 finetune: install
 	$(PY) -m pipeline.finetune --scenario=$(SCENARIO) --method=$(METHOD) $(if $(INIT),--init=$(INIT)) \
 		$(if $(filter command line,$(origin DATASET)),--dataset=$(DATASET)) --demonstrations=$(DEMOS) \
-		--episodes=$(FT_EPISODES) --seed=$(SEED) $(FT_GUIDE) --device=$(DEVICE) \
+		--episodes=$(FT_EPISODES) --seed=$(SEED) --guide=$(GUIDE) --realtime_factor=$(REALTIME) --device=$(DEVICE) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/$(SCENARIO)/$(METHOD)-s$(SEED)) \
 		$(if $(filter 1 true yes,$(RESUME)),--resume=true) $(if $(filter 1 true yes,$(APPEND_TO_DEMOS)),--append_to_demos=true)
 

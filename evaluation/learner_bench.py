@@ -24,6 +24,7 @@ import draccus
 import torch
 import torch.nn.functional as F
 
+from pipeline.protocol import frame_options
 from policies.config import PolicyConfig
 from policies.cpu import keep_freed_memory
 from policies.networks import Actor, TwinCritic, make_actor
@@ -106,6 +107,17 @@ def bc_step(actor: Actor, batch: dict) -> Callable[[], None]:
     return step
 
 
+def default_configs() -> dict[str, PolicyConfig]:
+    """Both actors on each scenario's frame (the left turn's is 160x90)."""
+    return {
+        f"{kind} ({scenario})": PolicyConfig(
+            kind=kind, scenario=scenario, **frame_options(scenario)
+        )
+        for scenario in ("overtake", "left_turn")
+        for kind in ("pta", "cnn")
+    }
+
+
 def bench_learner(
     repeats: int = 5,
     batch: int = 128,
@@ -113,7 +125,7 @@ def bench_learner(
     configs: dict[str, PolicyConfig] | None = None,
 ) -> list[dict]:
     """One row per actor kind: median BC samples/s and TD3 updates/s over ``repeats`` runs."""
-    configs = configs or {kind: PolicyConfig(kind=kind) for kind in ("pta", "cnn")}
+    configs = configs or default_configs()
     generator = torch.Generator().manual_seed(0)
     steps = {}
     for name, config in configs.items():

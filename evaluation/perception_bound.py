@@ -1,10 +1,10 @@
-"""What an overtaking driver reaches under the test protocol knowing only what the camera shows.
+"""What a driver reaches under the test protocol knowing only what the camera shows.
 
-    python -m evaluation.perception_bound --episodes=50 --seeds=3
+    python -m evaluation.perception_bound --scenario=overtake|left_turn --episodes=50 --seeds=3
 
 The scripted expert drives the test protocol's episodes (the reset seeds, densities and blind
-spot of ``make evaluate``, no guidance) once per perception: ``full`` knows every vehicle (the
-demonstrator); ``camera`` judges its gaps from the vehicles the ego's camera frame shows at that
+spot of ``make evaluate``, no guidance) once per perception: ``full`` knows every road user (the
+demonstrator); ``camera`` decides from the road users the ego's camera frame shows at that
 step, as a policy on the current frames must. The expert is
 not a learned policy: the ``camera`` row is what good decisions on the frame's information
 reach, a reference for what learning from that camera can be expected to give. Writes
@@ -27,7 +27,8 @@ from pipeline.protocol import (
     evaluation_seeds,
     protocol_blind_spot,
 )
-from scenarios.experts import OvertakeExpert
+from scenarios import ENV_IDS
+from scenarios.experts import PERCEPTIONS, make_expert
 
 
 @dataclass
@@ -45,7 +46,19 @@ class ExpertSettings:
 
 
 @dataclass
+class LeftTurnExpertSettings:
+    """``LeftTurnExpert``'s constructor options; the defaults are the demonstrator's."""
+
+    cruise_speed: float = 8.0
+    """Speed it drives at [m/s]."""
+    horizon: float = 6.5
+    """How far ahead its rollouts look for a clear crossing [s]."""
+
+
+@dataclass
 class PerceptionBoundConfig:
+    scenario: str = "overtake"
+    """overtake or left_turn."""
     episodes: int = 50
     """Test episodes per evaluation seed (the protocol's 50)."""
     seeds: int = 3
@@ -56,10 +69,12 @@ class PerceptionBoundConfig:
     """Highest test density."""
     blind_spot: str = TEST_BLIND_SPOT
     """The camera's blind spot: road_users (the protocol's), empty, black or none."""
-    perceptions: list[str] = field(default_factory=lambda: list(OvertakeExpert.PERCEPTIONS))
-    """Which perceptions to drive with (``OvertakeExpert.PERCEPTIONS``)."""
+    perceptions: list[str] = field(default_factory=lambda: list(PERCEPTIONS))
+    """Which perceptions to drive with: full, camera."""
     expert: ExpertSettings = field(default_factory=ExpertSettings)
-    """The expert's gap acceptance (``--expert.rear_margin=3``, ...)."""
+    """Overtaking: the expert's gap acceptance (``--expert.rear_margin=3``, ...)."""
+    left_turn_expert: LeftTurnExpertSettings = field(default_factory=LeftTurnExpertSettings)
+    """Left turn: the expert's speed and look-ahead (``--left_turn_expert.horizon=5``, ...)."""
     out: str = "outputs/eval/perception-bound"
     """Folder for metrics.json and episodes.csv."""
 
@@ -67,7 +82,7 @@ class PerceptionBoundConfig:
 class _ExpertAgent:
     """The expert as a rollout agent: it reads the environment, not the observation."""
 
-    def __init__(self, expert: OvertakeExpert, env) -> None:
+    def __init__(self, expert, env) -> None:
         self.expert, self.env = expert, env
 
     def reset(self) -> None:
@@ -79,24 +94,26 @@ class _ExpertAgent:
 
 def perception_bound(config: PerceptionBoundConfig) -> dict:
     blind_spot = protocol_blind_spot(config.blind_spot, config.density_low, config.density_high)
-    unknown = set(config.perceptions) - set(OvertakeExpert.PERCEPTIONS)
+    if config.scenario not in ENV_IDS:
+        raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
+    unknown = set(config.perceptions) - set(PERCEPTIONS)
     if unknown or not config.perceptions:
         raise ValueError(
-            f"--perceptions must name some of {list(OvertakeExpert.PERCEPTIONS)}, "
-            f"got {config.perceptions}"
+            f"--perceptions must name some of {list(PERCEPTIONS)}, got {config.perceptions}"
         )
+    settings = config.expert if config.scenario == "overtake" else config.left_turn_expert
     rows, results = [], {}
     for perception in config.perceptions:
 
         def expert_agent(env, perception=perception):
-            expert = OvertakeExpert(perception=perception, **asdict(config.expert))
+            expert = make_expert(config.scenario, perception=perception, **asdict(settings))
             return _ExpertAgent(expert, env.unwrapped)
 
         drove = []
         for seed in range(config.seeds):
             seed_rows = drive_unguided(
                 expert_agent,
-                "overtake",
+                config.scenario,
                 evaluation_seeds(seed, config.episodes),
                 evaluation_densities(
                     seed, config.episodes, config.density_low, config.density_high
@@ -107,7 +124,12 @@ def perception_bound(config: PerceptionBoundConfig) -> dict:
             drove += [{"perception": perception, "evaluation_seed": seed, **r} for r in seed_rows]
         rows += drove
         results[perception] = metrics(drove)
-    result = {"driver": "scripted expert", "settings": asdict(config), "by_perception": results}
+    result = {
+        "driver": "scripted expert",
+        "scenario": config.scenario,
+        "settings": asdict(config),
+        "by_perception": results,
+    }
     write_results(Path(config.out), rows, result)
     return result
 

@@ -5,7 +5,7 @@ control now (the paper's ``I(s_t)``) and with which action (``a_H``). The same g
 demonstrations (``agent_action=None``: it drives all the time) and supervises fine-tuning.
 """
 
-from guides.base import Guide, GuideDecision
+from guides.base import Guide, GuideDecision, SessionEnded
 from guides.surrogate import SurrogateConfig, SurrogateHuman
 
-__all__ = ["Guide", "GuideDecision", "SurrogateConfig", "SurrogateHuman"]
+__all__ = ["Guide", "GuideDecision", "SessionEnded", "SurrogateConfig", "SurrogateHuman"]

@@ -20,12 +20,35 @@ class GuideDecision:
     """Why the guide is in control (``demonstration``, ``danger``, ``disagreement``, ...)."""
 
 
+class SessionEnded(KeyboardInterrupt):
+    """The person closed the guide window or pressed Esc: stop after the finished episodes.
+
+    A ``KeyboardInterrupt``, so code that does not know it unwinds as on Ctrl-C."""
+
+
 class Guide(Protocol):
     kind: str
     """``surrogate``, ``keyboard`` or ``gamepad``."""
     is_surrogate: bool
     """True when a scripted stand-in, not a person, is guiding."""
+    realtime: bool
+    """True when a person drives: ``run_episode`` then steps the scenario at its policy
+    frequency in wall-clock time (times ``realtime_factor``); False runs as fast as it can."""
+    realtime_factor: float
+    """Wall-clock speed of a paced episode: 1 = real time, 0.5 = half speed."""
+    settings: dict
+    """What the dataset card and the MCAP log record about the guide (``{}`` for the surrogate)."""
 
     def reset(self, episode: int) -> None: ...
+
+    def notice(self, text: str) -> None:
+        """Tell the person what is happening while nothing drives (e.g. the learner's updates
+        between fine-tuning episodes); the surrogate ignores it."""
+
+    def frame(self, env) -> None:
+        """Show a simulator frame between two decisions (called only when ``realtime``)."""
+
+    def review(self, summary) -> bool:
+        """After an episode: whether to keep it (a person may discard it; the surrogate keeps)."""
 
     def __call__(self, env, agent_action: np.ndarray | None) -> GuideDecision: ...

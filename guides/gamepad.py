@@ -4,7 +4,9 @@ Axis mapping, inversion and deadzones are configuration; ``PROFILES["g29"]`` is 
 (steering axis 0, throttle 2, brake 1, pedals at +1 when released, as in the Hug-RL code). The
 person takes over when an input leaves its deadzone or the takeover button is held, and hands
 control back once every input has rested for ``release_steps`` steps. Inputs are read from the
-event queue (``JOYAXISMOTION``, ``JOYBUTTONDOWN/UP``), so a test can post them.
+event queue (``JOYAXISMOTION``, ``JOYBUTTONDOWN/UP``), so a test can post them. Any button
+starts an episode and keeps the one just driven; the keyboard's Backspace, P and Esc work as with
+the keyboard guide (``guides.person``).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 import pygame
 
 from guides.base import GuideDecision
-from guides.display import GuideWindow, input_events
+from guides.person import PersonGuide
 
 
 @dataclass
@@ -60,41 +62,50 @@ PROFILES = {
 }
 
 
-class GamepadGuide:
+class GamepadGuide(PersonGuide):
     kind = "gamepad"
-    is_surrogate = False
+    CONTROLS = {
+        "steering": ["stick / wheel: steer", "any button: start, keep"],
+        "pedal": ["throttle / brake pedal", "any button: start, keep"],
+    }
 
-    def __init__(self, action_name: str, profile: str | GamepadProfile = "gamepad", window=True):
-        if action_name not in ("steering", "pedal"):
-            raise ValueError(f"a gamepad drives steering or pedal, not {action_name!r}")
+    def __init__(
+        self,
+        action_name: str,
+        profile: str | GamepadProfile = "gamepad",
+        window: bool = True,
+        realtime_factor: float = 1.0,
+        countdown: int = 3,
+    ) -> None:
         if isinstance(profile, str):
             if profile not in PROFILES:
                 raise ValueError(
                     f"unknown gamepad profile {profile!r}; choose one of {list(PROFILES)}"
                 )
-            profile = PROFILES[profile]
-        self.action_name, self.profile = action_name, profile
-        self.window = GuideWindow("gamepad") if window else None
-        if self.window is None:
-            pygame.display.init()
+            self.profile_name, profile = profile, PROFILES[profile]
+        else:
+            self.profile_name = "custom"
+        super().__init__(action_name, window, realtime_factor, countdown)
+        self.profile = profile
         pygame.joystick.init()
         self.devices = [pygame.joystick.Joystick(i) for i in range(pygame.joystick.get_count())]
         self.axes: dict[int, float] = {}
         self.button_held = False
-        self.reset(0)
-
-    def reset(self, episode: int) -> None:
-        self.in_control = False
         self.resting = 0
-        self.interventions = 0
 
-    def _poll(self) -> None:
-        for event in input_events():
-            if event.type == pygame.JOYAXISMOTION:
-                self.axes[event.axis] = float(event.value)
-            elif event.type in (pygame.JOYBUTTONDOWN, pygame.JOYBUTTONUP):
-                if event.button == self.profile.takeover_button:
-                    self.button_held = event.type == pygame.JOYBUTTONDOWN
+    @property
+    def settings(self) -> dict:
+        return {**super().settings, "profile": self.profile_name}
+
+    def _reset_controls(self) -> None:
+        self.resting = 0
+
+    def _input(self, event) -> None:
+        if event.type == pygame.JOYAXISMOTION:
+            self.axes[event.axis] = float(event.value)
+        elif event.type in (pygame.JOYBUTTONDOWN, pygame.JOYBUTTONUP):
+            if event.button == self.profile.takeover_button:
+                self.button_held = event.type == pygame.JOYBUTTONDOWN
 
     def _raw(self, axis: Axis) -> float:
         return self.axes.get(axis.index, axis.rest)
@@ -107,8 +118,7 @@ class GamepadGuide:
         brake = max(p.brake.read(self._raw(p.brake)), 0.0)
         return float(np.clip(throttle - brake, -1.0, 1.0))
 
-    def __call__(self, env, agent_action: np.ndarray | None) -> GuideDecision:
-        self._poll()
+    def _decide(self, agent_action: np.ndarray | None) -> GuideDecision:
         command = self._command()
         active = command != 0.0 or self.button_held
         if active:
@@ -120,8 +130,6 @@ class GamepadGuide:
             if self.resting >= self.profile.release_steps:
                 self.in_control = False
         in_control = self.in_control or agent_action is None
-        if self.window is not None:
-            self.window.show(env, in_control, self.interventions)
         reason = "demonstration" if agent_action is None else "gamepad"
         return GuideDecision(
             in_control, np.array([command], np.float32), reason if in_control else None

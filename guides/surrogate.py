@@ -49,6 +49,8 @@ class SurrogateHuman:
 
     kind = "surrogate"
     is_surrogate = True
+    realtime = False  # a script needs no wall-clock pacing: episodes run as fast as they can
+    realtime_factor = 1.0
 
     def __init__(self, scenario: str, config: SurrogateConfig | None = None) -> None:
         self.config = config or SurrogateConfig()
@@ -64,8 +66,18 @@ class SurrogateHuman:
         self._held = 0
         self._in_control_reason: str | None = None
 
+    @property
+    def settings(self) -> dict:
+        return {}
+
     def notice(self, text: str) -> None:
         pass
+
+    def frame(self, env) -> None:
+        pass
+
+    def review(self, summary) -> bool:
+        return True
 
     def _danger(self, env, expert_action: np.ndarray) -> bool:
         state = env.unwrapped.ego_state()

@@ -35,14 +35,21 @@ class DatasetError(RuntimeError):
     """A dataset on disk that cannot be used as asked (wrong scenario, wrong features, ...)."""
 
 
-def features_for(scenario_action: str) -> dict:
-    """The LeRobot features of a recorded scenario; ``scenario_action`` names the action."""
+def scenario_features(env) -> dict:
+    """:func:`features_for` a scenario environment: its action and its camera's frame."""
+    base = env.unwrapped
+    return features_for(base.ACTION_NAME, (base.camera.height, base.camera.width, 3))
+
+
+def features_for(scenario_action: str, image_shape: tuple[int, int, int] = (45, 80, 3)) -> dict:
+    """The LeRobot features of a recorded scenario; ``scenario_action`` names the action,
+    ``image_shape`` is the camera frame's (height, width, 3)."""
     flag = {"dtype": "bool", "shape": (1,), "names": None}
     scalar = {"dtype": "float32", "shape": (1,), "names": None}
     return {
         "observation.image": {
             "dtype": "image",
-            "shape": (45, 80, 3),
+            "shape": tuple(image_shape),
             "names": ["height", "width", "channel"],
         },
         "observation.state": {

@@ -31,10 +31,10 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from guides import SurrogateConfig
+from guides import SessionEnded, SurrogateConfig
 from pipeline.agent import PolicyAgent
 from pipeline.cli import one_line_errors
-from pipeline.dataset import features_for, total_episodes
+from pipeline.dataset import scenario_features, total_episodes
 from pipeline.faults import kill_point
 from pipeline.mcap_log import McapLog
 from pipeline.offline_data import (
@@ -45,7 +45,7 @@ from pipeline.offline_data import (
     shaped_reward,
     transitions_from_frames,
 )
-from pipeline.protocol import check_training_seed, checkpoint_folder
+from pipeline.protocol import check_training_seed, checkpoint_folder, frame_options
 from pipeline.replay import ReplayBuffer
 from pipeline.rollout import run_episode
 from pipeline.session import make_guide, make_training_env, write_card
@@ -129,6 +129,10 @@ class FinetuneConfig:
     """surrogate (scripted stand-in), keyboard or gamepad (a person)."""
     gamepad_profile: str = "gamepad"
     """Axis mapping of the gamepad guide: gamepad or g29 (Logitech G29 wheel and pedals)."""
+    realtime_factor: float = 1.0
+    """A person's guided episodes run at this times real time (0.5: half speed)."""
+    countdown: int = 3
+    """Seconds of countdown before each of a person's guided episodes."""
     unguided_episodes: int | None = None
     """Final episodes without guidance (default: 100, or the last fifth of shorter runs)."""
     penalty: float = 1.0
@@ -205,7 +209,10 @@ def build_learner(config: FinetuneConfig, method: Method, device: torch.device) 
         actor = load_policy(folder, scenario=config.scenario, kind=method.policy, device=device)
         lr = FINETUNE_ACTOR_LR if config.actor_lr is None else config.actor_lr
     else:
-        actor = make_actor(PolicyConfig(kind=method.policy, scenario=config.scenario)).to(device)
+        policy = PolicyConfig(
+            kind=method.policy, scenario=config.scenario, **frame_options(config.scenario)
+        )
+        actor = make_actor(policy).to(device)
         lr = SCRATCH_ACTOR_LR if config.actor_lr is None else config.actor_lr
     warmup = config.actor_warmup if method.pretrained else 0
     td3 = TD3Config(
@@ -271,7 +278,7 @@ def finetune(config: FinetuneConfig) -> dict:
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
     timing = {"drive_s": 0.0, "learn_s": 0.0}
     with Session(config, method, run_id) as session:
-        progress = _drive(config, method, session, learner, buffer, rng, start, timing)
+        progress = OnlineLoop(config, method, session, learner, buffer, rng, timing).run(start)
     _save(out, learner, progress, rng)
     result = _summarize(out, config, timing, session.guide)
     (out / "run.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -368,12 +375,19 @@ class Session:
         self.base = self.env.unwrapped
         fps = self.base.config["policy_frequency"]
         self.guide = (
-            make_guide(config.scenario, config.guide, config.surrogate, config.gamepad_profile)
+            make_guide(
+                config.scenario,
+                config.guide,
+                config.surrogate,
+                config.gamepad_profile,
+                config.realtime_factor,
+                config.countdown,
+            )
             if method.guidance
             else None
         )
         dataset = Path(config.dataset)
-        features = features_for(self.base.ACTION_NAME)
+        features = scenario_features(self.env)
         self.writer = EpisodeWriter(dataset, f"local/{dataset.name}", fps, features, self.base.TASK)
         out = Path(config.out)
         self.log = McapLog(out / "logs" / f"{time.strftime('%Y%m%d-%H%M%S')}.mcap", fps)
@@ -394,54 +408,78 @@ class Session:
             write_card(dataset, self.config.scenario, self.base.TASK)
 
 
-def _drive(config, method, session, learner, buffer, rng, start: Progress, timing) -> Progress:
-    """Episodes ``start.episodes`` .. ``config.episodes - 1``: drive, store, learn, log."""
-    tail_start = config.episodes - unguided_tail(config)
-    agent = PolicyAgent(learner.actor, noise_std=learner.config.exploration_noise, rng=rng)
-    random_agent = RandomAgent(rng)
-    penalty = config.penalty if method.guidance else None
-    progress, recent = start, []
-    bar = tqdm(
-        range(start.episodes, config.episodes),
-        initial=start.episodes,
-        total=config.episodes,
-        desc=f"finetune {config.method} on {config.scenario}",
-    )
-    for episode in bar:
-        guide = session.guide if episode < tail_start else None
-        scratch = not method.pretrained and progress.steps < config.random_steps
+class OnlineLoop:
+    """Algorithm 1's outer loop: each episode is driven (guided until the unguided tail),
+    appended to the dataset, stored in the replay and learned from; rows, TensorBoard and
+    checkpoints on the way."""
+
+    def __init__(self, config, method, session, learner, buffer, rng, timing) -> None:
+        self.config, self.method, self.session = config, method, session
+        self.learner, self.buffer, self.rng, self.timing = learner, buffer, rng, timing
+        self.penalty = config.penalty if method.guidance else None
+        self.tail_start = config.episodes - unguided_tail(config)
+        self.agent = PolicyAgent(learner.actor, noise_std=learner.config.exploration_noise, rng=rng)
+        self.random_agent = RandomAgent(rng)
+        self.recent: list[bool] = []
+
+    def run(self, start: Progress) -> Progress:
+        """Episodes ``start.episodes`` .. ``episodes - 1``, or until the person ends the session
+        (the finished episodes kept; the run resumes from them)."""
+        config, progress = self.config, start
+        bar = tqdm(
+            range(start.episodes, config.episodes),
+            initial=start.episodes,
+            total=config.episodes,
+            desc=f"finetune {config.method} on {config.scenario}",
+        )
+        try:
+            for episode in bar:
+                progress = self.episode(episode, progress, bar)
+        except SessionEnded:
+            bar.close()
+            print(
+                f"the person ended the session after {progress.episodes} episodes; they are in "
+                f"{config.dataset}: resume with --resume=true (make finetune ... RESUME=1)"
+            )
+        return progress
+
+    def episode(self, episode: int, progress: Progress, bar) -> Progress:
+        config, learner = self.config, self.learner
+        guide = self.session.guide if episode < self.tail_start else None
+        scratch = not self.method.pretrained and progress.steps < config.random_steps
         t0 = time.perf_counter()
         learner.actor.eval()
         frames, summary = run_episode(
-            session.env,
+            self.session.env,
             guide,
             episode,
             episode_seed(config.seed, episode),
-            agent=random_agent if scratch else agent,
-            log=session.log,
+            agent=self.random_agent if scratch else self.agent,
+            log=self.session.log,
         )
         data = transitions_from_frames(frames, episode)
         t1 = time.perf_counter()
-        session.writer.write(frames, _dataset_summary(summary, guide, session.run_id, config))
-        kill_point("episode_journaled")
-        add_to_buffer(buffer, data, penalty)
-        progress = Progress(episode + 1, progress.steps + len(frames))
-        if guide is not None:
-            guide.notice(f"learning: {len(frames) * config.updates_per_step} updates ...")
-        losses = _learn(
-            learner, buffer, len(frames) * config.updates_per_step, config.learning_starts
+        self.session.writer.write(
+            frames, _dataset_summary(summary, guide, self.session.run_id, config)
         )
+        kill_point("episode_journaled")
+        add_to_buffer(self.buffer, data, self.penalty)
+        progress = Progress(episode + 1, progress.steps + len(frames))
+        updates = len(frames) * config.updates_per_step
+        if guide is not None:
+            guide.notice(f"learning: {updates} updates ...")
+        losses = _learn(learner, self.buffer, updates, config.learning_starts)
         learner.decay_lr()
-        timing["drive_s"] += t1 - t0
-        timing["learn_s"] += time.perf_counter() - t1
-        row = _episode_row(episode, summary, guide is not None, data, penalty, learner, losses)
+        self.timing["drive_s"] += t1 - t0
+        self.timing["learn_s"] += time.perf_counter() - t1
+        row = _episode_row(episode, summary, guide is not None, data, self.penalty, learner, losses)
         _append_row(Path(config.out) / "episodes.csv", row)
-        _log_to_board(session.board, episode, row, losses)
-        recent = (recent + [summary.success])[-20:]
-        bar.set_postfix(success=f"{np.mean(recent):.0%}", guided=guide is not None)
+        _log_to_board(self.session.board, episode, row, losses)
+        self.recent = (self.recent + [summary.success])[-20:]
+        bar.set_postfix(success=f"{np.mean(self.recent):.0%}", guided=guide is not None)
         if (episode + 1) % config.checkpoint_every == 0:
-            _save(Path(config.out), learner, progress, rng)
-    return progress
+            _save(Path(config.out), learner, progress, self.rng)
+        return progress
 
 
 def _dataset_summary(summary, guide, run_id: str, config: FinetuneConfig) -> dict:
@@ -584,7 +622,7 @@ def _flush_journal(config: FinetuneConfig) -> None:
     dataset = Path(config.dataset)
     env = make_training_env(config.scenario, config.density)
     base = env.unwrapped
-    fps, features = base.config["policy_frequency"], features_for(base.ACTION_NAME)
+    fps, features = base.config["policy_frequency"], scenario_features(env)
     EpisodeWriter(dataset, f"local/{dataset.name}", fps, features, base.TASK).close()
     env.close()
 

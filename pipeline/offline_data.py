@@ -27,9 +27,9 @@ class Transitions:
     """Column arrays, one row per recorded step."""
 
     state: np.ndarray
-    """(N, 2, 45, 80) uint8 policy state s_t."""
+    """(N, 2, H, W) uint8 policy state s_t."""
     next_state: np.ndarray
-    """(N, 2, 45, 80) uint8 s_{t+1}; for an episode's last step, s_t itself (see ``bootstrap``)."""
+    """(N, 2, H, W) uint8 s_{t+1}; for an episode's last step, s_t itself (see ``bootstrap``)."""
     action: np.ndarray
     """(N, A) float32 executed action a_t (the guide's where it intervened)."""
     reward: np.ndarray

@@ -25,7 +25,7 @@ from tqdm import tqdm
 from pipeline.cli import one_line_errors
 from pipeline.offline_data import Transitions, demonstrations, split_episodes
 from pipeline.policy_eval import evaluate_policy, metrics
-from pipeline.protocol import evaluation_seeds, scenario_of_task
+from pipeline.protocol import evaluation_seeds, frame_options, scenario_of_task
 from policies.augment import random_shift
 from policies.checkpoint import save_pretrained
 from policies.config import KINDS, PolicyConfig
@@ -101,7 +101,12 @@ def pretrain(config: PretrainConfig) -> dict:
     transitions, scenario = load_demonstrations(root)
     train, val = split_episodes(transitions, config.validation_fraction, config.seed)
     actor = make_actor(
-        PolicyConfig(kind=config.policy, scenario=scenario, action_dim=train.action.shape[1])
+        PolicyConfig(
+            kind=config.policy,
+            scenario=scenario,
+            action_dim=train.action.shape[1],
+            **frame_options(scenario),
+        )
     ).to(device)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -155,7 +160,15 @@ def load_demonstrations(root: Path) -> tuple[Transitions, str]:
     tasks = list(LeRobotDatasetMetadata(f"local/{root.name}", root=root).tasks.index)
     if len(tasks) != 1:
         raise ValueError(f"{root} holds {len(tasks)} tasks; behaviour cloning needs one scenario")
-    return transitions, scenario_of_task(tasks[0])
+    scenario = scenario_of_task(tasks[0])
+    options = frame_options(scenario)
+    recorded = transitions.state.shape[2:]
+    if recorded != (options["height"], options["width"]):
+        raise ValueError(
+            f"{root} holds {recorded[1]}x{recorded[0]} frames; {scenario}'s camera now gives "
+            f"{options['width']}x{options['height']}: record the demonstrations again"
+        )
+    return transitions, scenario
 
 
 def explained_variance(mse: float, data: Transitions) -> float | None:

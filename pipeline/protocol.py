@@ -24,6 +24,29 @@ SEEDS_PER_RUN = 10_000
 
 SCENARIO_TASKS = {"overtake": OvertakeEnv.TASK, "left_turn": LeftTurnEnv.TASK}
 """The task string each scenario writes into its datasets."""
+SCENARIO_CAMERAS = {"overtake": OvertakeEnv.camera, "left_turn": LeftTurnEnv.camera}
+"""The camera each scenario's frames come from."""
+BASE_WIDTH = 80
+"""The frame width the actor's default encoder (a 5x5 stride-5 first convolution) is made for."""
+
+
+def frame_options(scenario: str) -> dict:
+    """The ``PolicyConfig`` fields that fit the scenario's frame: its size, and a first
+    convolution whose kernel and stride grow with the frame (``k`` times the 80-pixel width:
+    ``5k`` x ``5k``, stride ``5k``), so that a larger frame gives the same tokens at the same
+    cost per update rather than a slower learner."""
+    if scenario not in SCENARIO_CAMERAS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose one of {sorted(SCENARIO_CAMERAS)}")
+    camera = SCENARIO_CAMERAS[scenario]
+    k = camera.width // BASE_WIDTH
+    if camera.width % BASE_WIDTH or camera.height * BASE_WIDTH != 45 * camera.width:
+        raise ValueError(f"{scenario}'s {camera.width}x{camera.height} frame is not 80x45 scaled")
+    return {
+        "height": camera.height,
+        "width": camera.width,
+        "kernel_sizes": (5 * k, 3),
+        "strides": (5 * k, 2),
+    }
 
 
 def evaluation_seeds(seed: int, episodes: int) -> list[int]:

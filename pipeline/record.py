@@ -2,15 +2,24 @@
 
     python -m pipeline.record --scenario=overtake --guide=surrogate --episodes=20 \
         --dataset=datasets/overtake-demos
+    python -m pipeline.record --scenario=overtake --guide=keyboard --episodes=20 \
+        --dataset=datasets/overtake-mine --realtime_factor=0.5
 
 Recording into an existing dataset appends after its episodes; another scenario or other
 features is an error that writes nothing. Every finished episode survives Ctrl-C, SIGTERM and
 SIGKILL (see ``pipeline.dataset``).
+
+A person (keyboard, gamepad, g29) drives in real time and runs the session from the window
+(``guides.person``): Space starts each episode after a countdown, P pauses, Backspace on the
+end-of-episode screen discards the episode just driven (it is driven again, same seed), Esc or
+closing the window ends the session with every finished episode kept. ``--episodes`` counts the
+episodes kept.
 """
 
 from __future__ import annotations
 
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,8 +27,8 @@ from pathlib import Path
 import draccus
 from tqdm import tqdm
 
-from guides import SurrogateConfig
-from pipeline.dataset import features_for
+from guides import SessionEnded, SurrogateConfig
+from pipeline.dataset import scenario_features
 from pipeline.mcap_log import McapLog
 from pipeline.rollout import run_episode
 from pipeline.session import make_guide, make_training_env, write_card
@@ -32,9 +41,9 @@ class RecordConfig:
     scenario: str = "overtake"
     """overtake or left_turn."""
     guide: str = "surrogate"
-    """surrogate (a scripted stand-in), keyboard or gamepad (a person, in a pygame window)."""
+    """surrogate (a scripted stand-in), keyboard, gamepad or g29 (a person, in a window)."""
     episodes: int = 20
-    """Episodes to record."""
+    """Episodes to record (a person's discarded episodes do not count)."""
     dataset: str = "datasets/overtake-demos"
     """Dataset root; created, or appended to."""
     repo_id: str | None = None
@@ -52,44 +61,44 @@ class RecordConfig:
     ``density``."""
     gamepad_profile: str = "gamepad"
     """Axis mapping of the gamepad guide: gamepad or g29 (Logitech G29 wheel and pedals)."""
+    realtime_factor: float = 1.0
+    """A person's episodes run at this times real time (0.5: half speed); not the surrogate's."""
+    countdown: int = 3
+    """Seconds of countdown after a person presses Space, before each episode starts."""
+    duration: float | None = None
+    """Simulated seconds per episode (None: the scenario's own, 15 s overtaking, 35 s left turn)."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     """How the surrogate human behaves."""
 
 
 def record(config: RecordConfig) -> dict:
-    if config.scenario not in ENV_IDS:
-        raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
-    guide = make_guide(config.scenario, config.guide, config.surrogate, config.gamepad_profile)
+    _check(config)
+    guide = make_guide(
+        config.scenario,
+        config.guide,
+        config.surrogate,
+        config.gamepad_profile,
+        config.realtime_factor,
+        config.countdown,
+    )
     env = make_training_env(
         config.scenario, config.density, config.rear_vacancy, config.density_low
     )
     base = env.unwrapped
+    if config.duration is not None:
+        base.config["duration"] = float(config.duration)
     root = Path(config.dataset)
     repo_id = config.repo_id or f"local/{root.name}"
     fps = base.config["policy_frequency"]
-    writer = EpisodeWriter(root, repo_id, fps, features_for(base.ACTION_NAME), base.TASK)
-    first = writer.next_episode
+    writer = EpisodeWriter(root, repo_id, fps, scenario_features(env), base.TASK)
     run = time.strftime("%Y%m%d-%H%M%S")
     log_path = root / "logs" / f"{run}.mcap"
     # lerobot creates the dataset folder itself: until then the log waits beside it
     log = McapLog(log_path if writer.exists else root.parent / f".{root.name}-{run}.mcap", fps)
-    stats = {"episodes": 0, "success": 0, "interventions": 0, "frames": 0}
+    stats = {"episodes": 0, "discarded": 0, "success": 0, "interventions": 0, "frames": 0}
     previous_sigterm = signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
-        bar = tqdm(range(config.episodes), desc=f"record {config.scenario} ({guide.kind})")
-        for k in bar:
-            episode = first + k
-            frames, summary = run_episode(env, guide, episode, config.seed + episode, log=log)
-            writer.write(
-                frames, {**summary.__dict__, "guide": guide.kind, "surrogate": guide.is_surrogate}
-            )
-            if log.path != log_path and writer.exists:
-                log.move_to(log_path)
-            stats["episodes"] += 1
-            stats["success"] += int(summary.success)
-            stats["interventions"] += summary.interventions
-            stats["frames"] += len(frames)
-            bar.set_postfix(success=f"{stats['success'] / stats['episodes']:.0%}")
+        _session(config, env, guide, writer, log, log_path, stats)
     finally:
         log.close()
         env.close()
@@ -102,6 +111,82 @@ def record(config: RecordConfig) -> dict:
     return {**stats, "dataset": str(root), "log": str(log.path)}
 
 
+def _check(config: RecordConfig) -> None:
+    if config.scenario not in ENV_IDS:
+        raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
+    if not config.realtime_factor > 0:
+        raise ValueError(f"realtime_factor must be > 0, got {config.realtime_factor}")
+    if config.duration is not None and not config.duration > 0:
+        raise ValueError(f"duration must be > 0 seconds, got {config.duration}")
+
+
+def _session(config, env, guide, writer, log, log_path, stats) -> None:
+    """Drive until ``config.episodes`` are kept, or until the person ends the session."""
+    first = writer.next_episode
+    bar = tqdm(total=config.episodes, desc=f"record {config.scenario} ({guide.kind})")
+    held = HeldLog(log)
+    try:
+        while stats["episodes"] < config.episodes:
+            episode = first + stats["episodes"]  # a discarded episode is driven again
+            frames, summary = run_episode(env, guide, episode, config.seed + episode, log=held)
+            if not guide.review(summary):
+                held.drop()
+                stats["discarded"] += 1
+                _report(summary, "discarded", guide)
+                continue
+            held.commit()
+            writer.write(
+                frames, {**summary.__dict__, "guide": guide.kind, "surrogate": guide.is_surrogate}
+            )
+            if log.path != log_path and writer.exists:
+                log.move_to(log_path)
+            stats["episodes"] += 1
+            stats["success"] += int(summary.success)
+            stats["interventions"] += summary.interventions
+            stats["frames"] += len(frames)
+            _report(summary, "kept", guide)
+            bar.update(1)
+            bar.set_postfix(success=f"{stats['success'] / stats['episodes']:.0%}")
+    except SessionEnded as ended:
+        print(f"session ended: {ended}", file=sys.stderr, flush=True)
+    finally:
+        bar.close()
+
+
+def _report(summary, verdict: str, guide) -> None:
+    """One line per episode a person drove: what was kept, and how long it took."""
+    if not guide.realtime:
+        return
+    tqdm.write(
+        f"episode {summary.episode}: {verdict}, {summary.steps} steps in "
+        f"{summary.wall_s:.2f} s wall, success={summary.success}",
+        file=sys.stderr,
+    )
+
+
+class HeldLog:
+    """Holds one episode's MCAP messages until it is kept: a discarded episode, or one cut off
+    by the end of the session, leaves nothing in the log (as in the dataset)."""
+
+    def __init__(self, log: McapLog) -> None:
+        self.log, self.messages = log, []
+
+    def write(self, topic: str, message: dict, advance: bool = False) -> None:
+        self.messages.append((topic, message, advance))
+
+    def flush(self) -> None:
+        pass
+
+    def commit(self) -> None:
+        for topic, message, advance in self.messages:
+            self.log.write(topic, message, advance=advance)
+        self.log.flush()
+        self.messages = []
+
+    def drop(self) -> None:
+        self.messages = []
+
+
 def _exit_on_sigterm(signum, frame) -> None:
     raise SystemExit(128 + signum)  # unwinds through ``finally`` like Ctrl-C: the log is closed
 
@@ -109,9 +194,10 @@ def _exit_on_sigterm(signum, frame) -> None:
 def main() -> None:
     config = draccus.parse(config_class=RecordConfig)
     result = record(config)
+    discarded = f", {result['discarded']} discarded" if config.guide != "surrogate" else ""
     print(
-        f"recorded {result['episodes']} episodes ({result['frames']} frames) into "
-        f"{result['dataset']}; guide: {config.guide}"
+        f"recorded {result['episodes']} episodes kept{discarded} ({result['frames']} frames) "
+        f"into {result['dataset']}; guide: {config.guide}"
         f"{' (a scripted stand-in, not a person)' if config.guide == 'surrogate' else ''}; "
         f"log: {result['log']}"
     )

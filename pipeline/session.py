@@ -41,17 +41,22 @@ def make_guide(
     guide: str,
     surrogate: SurrogateConfig | None = None,
     gamepad_profile: str = "gamepad",
+    realtime_factor: float = 1.0,
+    countdown: int = 3,
 ) -> Guide:
     """The guide that demonstrates or takes over: the surrogate (a scripted stand-in) or a
-    person at a keyboard, gamepad or wheel."""
+    person at a keyboard, gamepad or wheel (``g29``: the gamepad guide with the G29 profile),
+    paced at ``realtime_factor`` times real time, each episode started after a ``countdown``."""
     if guide == "surrogate":
         return SurrogateHuman(scenario, surrogate)
     action_name = "steering" if scenario == "overtake" else "pedal"
+    person = {"realtime_factor": realtime_factor, "countdown": countdown}
     if guide == "keyboard":
-        return KeyboardGuide(action_name)
-    if guide == "gamepad":
-        return GamepadGuide(action_name, gamepad_profile)
-    raise ValueError(f"unknown guide {guide!r}; choose one of {list(GUIDES)}")
+        return KeyboardGuide(action_name, **person)
+    if guide in ("gamepad", "g29"):
+        profile = "g29" if guide == "g29" else gamepad_profile
+        return GamepadGuide(action_name, profile, **person)
+    raise ValueError(f"unknown guide {guide!r}; choose one of {[*GUIDES, 'g29']}")
 
 
 def write_card(root: Path, scenario: str, task: str) -> None:
@@ -65,12 +70,7 @@ def write_card(root: Path, scenario: str, task: str) -> None:
                 row = json.loads(line)
                 by_index[row["index"]] = row  # a replayed journal may repeat a row
         rows = [by_index[i] for i in sorted(by_index) if i < total]
-    guides = sorted(
-        {
-            ("surrogate (scripted stand-in, not a person)" if r["surrogate"] else r["guide"])
-            for r in rows
-        }
-    )
+    guides = sorted({_guide_line(r) for r in rows})
     n = len(rows)
     success = sum(r["success"] for r in rows) / n if n else 0.0
     interventions = sum(r["interventions"] for r in rows)
@@ -87,7 +87,7 @@ A LeRobotDataset v3.0 recorded by pta-rlhg on highway-env.
 - success rate: {success:.0%}
 - interventions: {interventions} ({sum(r["intervened_steps"] for r in rows)} guided steps)
 
-Features: `observation.image` (45x80x3 RGB), `observation.state`, `action`, `next.reward`,
+Features: `observation.image` (the camera RGB frame), `observation.state`, `action`, `next.reward`,
 `next.done`, `complementary_info.is_intervention` (the guide was in control),
 `complementary_info.policy_action` (the agent's proposal; equal to `action` in demonstrations),
 `complementary_info.collision`, `complementary_info.is_success`, `complementary_info.distance`.
@@ -95,3 +95,13 @@ Features: `observation.image` (45x80x3 RGB), `observation.state`, `action`, `nex
     tmp = root / "README.md.tmp"
     tmp.write_text(card)
     tmp.replace(root / "README.md")
+
+
+def _guide_line(row: dict) -> str:
+    """How the card names an episode's guide: the surrogate as such, a person's with its
+    settings, e.g. ``gamepad (profile=g29, realtime_factor=0.5)``."""
+    if row["surrogate"]:
+        return "surrogate (scripted stand-in, not a person)"
+    settings = row.get("guide_settings") or {}
+    details = ", ".join(f"{key}={value}" for key, value in sorted(settings.items()))
+    return f"{row['guide']} ({details})" if details else row["guide"]

@@ -43,6 +43,12 @@ def lane_keeping_steering(
     return float(np.clip(steering / max_steering, -1.0, 1.0))
 
 
+PERCEPTIONS = ("full", "camera")
+"""What an expert decides from: full, every road user (the simulator's state: how it
+demonstrates); camera, only those the ego's camera frame shows at this step
+(``DrivingScenario.camera_shows``, blind spot included: what a policy on its frames can know)."""
+
+
 class OvertakeExpert:
     """Moves one lane left whenever the gaps in the next lane are safe, then keeps its lane.
 
@@ -59,7 +65,7 @@ class OvertakeExpert:
     :data:`LANE_CHANGE_HEADING`.
     """
 
-    PERCEPTIONS = ("full", "camera")
+    PERCEPTIONS = PERCEPTIONS
     LANE_CHANGE_HEADING = 0.12
     """Heading cap of a lane change [rad]: at ~10 m/s about 3.5 s for one lane."""
 
@@ -147,6 +153,7 @@ class LeftTurnExpert:
     """
 
     BRAKE_MAX = PedalEgo.BRAKE_MAX
+    PERCEPTIONS = PERCEPTIONS
 
     def __init__(
         self,
@@ -156,7 +163,11 @@ class LeftTurnExpert:
         margin: tuple[float, float] = (1.5, 0.8),
         pedestrian_margin: float = 1.0,
         comfort_deceleration: float = 2.5,
+        perception: str = "full",
     ) -> None:
+        if perception not in self.PERCEPTIONS:
+            raise ValueError(f"perception must be one of {self.PERCEPTIONS}, got {perception!r}")
+        self.perception = perception
         self.cruise_speed = cruise_speed
         self.dt = dt
         self.times = np.arange(dt, horizon + 1e-9, dt)
@@ -247,14 +258,21 @@ class LeftTurnExpert:
         return xy, np.interp(xs, along, points[:, 2]), first
 
     # --- the others -----------------------------------------------------------------------------
+    def known(self, env) -> tuple[list, list]:
+        """The cars and the pedestrians the expert knows of (``perception``)."""
+        cars = [v for v in env.road.vehicles if v is not env.vehicle]
+        pedestrians = list(env.road.pedestrians)
+        if self.perception == "camera":
+            cars = [v for v in cars if env.camera_shows(v)]
+            pedestrians = [p for p in pedestrians if env.camera_shows(p)]
+        return cars, pedestrians
+
     def _predictions(self, env):
         """Positions (N, T, 2), headings (N, T), half extents (N, 2), is-pedestrian (N,)."""
-        ego = env.vehicle
         positions, headings, extents = [], [], []
         network = env.road.network
-        for vehicle in env.road.vehicles:
-            if vehicle is ego:
-                continue
+        cars, walkers = self.known(env)
+        for vehicle in cars:
             route = list(vehicle.route or [])
             if not route or route[0][:2] != vehicle.lane_index[:2]:
                 route = [vehicle.lane_index] + route  # the route may already omit this lane
@@ -274,12 +292,12 @@ class LeftTurnExpert:
                 positions.append(np.array([p for p, _ in pose]))
                 headings.append(np.array([h for _, h in pose]))
                 extents.append(extent)
-        for pedestrian in env.road.pedestrians:
+        for pedestrian in walkers:
             positions.append(pedestrian.position_after(self.times))
             headings.append(np.full(len(self.times), pedestrian.heading))
             size = pedestrian.LENGTH / 2 + self.pedestrian_margin
             extents.append((size, size))
-        is_pedestrian = np.arange(len(positions)) >= len(positions) - len(env.road.pedestrians)
+        is_pedestrian = np.arange(len(positions)) >= len(positions) - len(walkers)
         if not positions:
             empty = np.zeros((0, len(self.times)))
             return empty[..., None].repeat(2, -1), empty, np.zeros((0, 2)), np.zeros(0, bool)
@@ -319,9 +337,7 @@ class LeftTurnExpert:
         along, points, _ = self._route_geometry(env)
         ego = env.vehicle
         best = None
-        for vehicle in env.road.vehicles:
-            if vehicle is ego:
-                continue
+        for vehicle in self.known(env)[0]:
             distances = np.linalg.norm(points[:, :2] - vehicle.position, axis=1)
             k = int(np.argmin(distances))
             if (

@@ -1,5 +1,8 @@
 """The guides: surrogate intervention rule on the real simulator; keyboard and gamepad driven by
-real pygame events posted to the event queue (offscreen, no display)."""
+real pygame events posted to the event queue (offscreen, no display). ``test_person.py`` drives
+the real recorder in a real X server."""
+
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -7,9 +10,12 @@ import pygame
 import pytest
 
 import scenarios
-from guides import SurrogateConfig, SurrogateHuman
+from guides import SessionEnded, SurrogateConfig, SurrogateHuman
+from guides.display import YOU
 from guides.gamepad import PROFILES, Axis, GamepadGuide
 from guides.keyboard import KeyboardGuide
+from pipeline.rollout import run_episode
+from pipeline.session import make_guide
 from scenarios.experts import OvertakeExpert
 
 
@@ -90,11 +96,105 @@ def test_keyboard_pedal_and_window_close():
         guide(env, np.zeros(1, np.float32))
 
 
-def test_keyboard_window_renders_offscreen(overtake):
+def short(scenario: str, seconds: float):
+    env = gym.make(scenarios.ENV_IDS[scenario])
+    env.unwrapped.config["duration"] = seconds
+    return env
+
+
+def test_the_window_shows_a_drivers_view_a_panel_and_who_drives(overtake):
     guide = KeyboardGuide("steering", window=True)
-    guide(overtake, None)
-    frame = pygame.surfarray.array3d(guide.window.screen)
-    assert frame.shape == (640, 360, 3) and frame.std() > 0
+    guide(overtake, None)  # a demonstration: the person drives
+    frame = pygame.surfarray.array3d(guide.window.screen)  # (x, y, rgb)
+    assert frame.shape == (960 + 320, 440, 3)
+    view, panel = frame[:960], frame[960:]
+    assert view[6:-6, 6:-6].std() > 0 and panel.std() > 0
+    assert tuple(view[2, 200]) == YOU  # the red border: you drive
+    inset = panel[12 : 12 + 240, 208 : 208 + 135]
+    policy = np.swapaxes(np.kron(overtake.unwrapped.camera_image(), np.ones((3, 3, 1))), 0, 1)
+    np.testing.assert_array_equal(inset, policy)  # the policy's frame, enlarged
+    left_turn = gym.make(scenarios.ENV_IDS["left_turn"])
+    left_turn.reset(seed=0)
+    KeyboardGuide("pedal", window=True)(left_turn, None)
+    assert pygame.display.get_surface().get_size() == (640 + 320, 640)
+
+
+def test_the_window_does_not_change_the_policys_observation():
+    def drive(guide):
+        env = short("overtake", 3.0)
+        steer = iter(0.15 * np.sin(np.arange(100) / 3.0).astype(np.float32))
+        pygame.event.clear()
+        pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_SPACE))  # start
+        frames, _ = run_episode(env, guide, 0, seed=5, agent=lambda obs: np.array([next(steer)]))
+        return frames
+
+    alone = drive(None)
+    watched = drive(KeyboardGuide("steering", window=True, realtime_factor=20.0, countdown=0))
+    assert len(alone) == len(watched) == 15
+    for a, b in zip(alone, watched, strict=True):
+        assert a.image.tobytes() == b.image.tobytes() and a.state.tobytes() == b.state.tobytes()
+        assert not b.is_intervention
+
+
+def test_a_person_drives_in_wall_clock_time_and_the_surrogate_does_not():
+    env = short("overtake", 2.0)
+    guide = KeyboardGuide("steering", window=False, realtime_factor=2.5)
+    start = time.perf_counter()
+    frames, summary = run_episode(env, guide, 0, seed=1)
+    took = time.perf_counter() - start
+    assert len(frames) == 10 and summary.guide_settings["realtime_factor"] == 2.5
+    assert 0.75 <= summary.wall_s <= took < 2.0  # 10 steps at 5 Hz x 2.5 = 0.8 s
+    env = gym.make(scenarios.ENV_IDS["overtake"])
+    frames, summary = run_episode(env, SurrogateHuman("overtake"), 0, seed=1)
+    assert summary.wall_s < 0.5 * len(frames) / 5  # 15 s of driving in well under 7.5 s
+    assert summary.guide_settings == {}
+
+
+def drive_one(guide, *keys):
+    """One short episode, started with Space; then ``keys`` are pressed on the end screen."""
+    env = short("overtake", 0.4)
+    pygame.event.clear()
+    pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_SPACE))
+    _, summary = run_episode(env, guide, 0, seed=2)
+    for key in keys:
+        pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=key))
+    return env, summary
+
+
+def test_the_end_of_episode_screen_keeps_discards_and_ends():
+    guide = KeyboardGuide("steering", window=True, realtime_factor=10.0, countdown=0)
+    _, summary = drive_one(guide, pygame.K_BACKSPACE)
+    assert guide.review(summary) is False and guide.discarded == 1
+    _, summary = drive_one(guide, pygame.K_RETURN)
+    assert guide.review(summary) is True and guide.kept == 1
+    env, summary = drive_one(guide, pygame.K_ESCAPE)
+    assert guide.review(summary) is True and guide.kept == 2  # Esc keeps the finished episode
+    with pytest.raises(SessionEnded, match="Esc"):  # ... and ends the session
+        run_episode(env, guide, 1, seed=3)
+
+
+def test_closing_the_window_mid_episode_ends_the_session():
+    guide = KeyboardGuide("steering", window=True, realtime_factor=10.0, countdown=0)
+    env = short("overtake", 2.0)
+    pygame.event.clear()
+    pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_SPACE))
+    pygame.event.post(pygame.event.Event(pygame.QUIT))
+    with pytest.raises(SessionEnded, match="closed"):
+        run_episode(env, guide, 0, seed=0)
+    assert "_automatic_rendering" not in vars(env.unwrapped)  # the pacing hook is gone
+
+
+def test_make_guide_names_the_persons_guide_and_its_settings():
+    wheel = make_guide("left_turn", "g29", realtime_factor=0.5)
+    assert wheel.kind == "gamepad" and wheel.realtime and wheel.profile is PROFILES["g29"]
+    assert wheel.settings == {"realtime_factor": 0.5, "profile": "g29"}
+    keyboard = make_guide("overtake", "keyboard")
+    assert keyboard.settings == {"realtime_factor": 1.0, "ramp": 0.34}
+    assert not make_guide("overtake", "surrogate").realtime
+    with pytest.raises(ValueError, match="realtime_factor must be > 0"):
+        make_guide("overtake", "keyboard", realtime_factor=0.0)
+    with pytest.raises(ValueError, match="g29"):
+        make_guide("overtake", "wheel")
 
 
 def test_gamepad_axis_deadzone_and_release(overtake):
@@ -131,3 +231,19 @@ def test_axis_inversion_by_configuration():
     assert inverted.read(-0.5) == pytest.approx(0.5)
     with pytest.raises(ValueError, match="profile"):
         GamepadGuide("steering", profile="wheel", window=False)
+
+
+def test_a_gamepad_button_starts_and_keeps_and_the_window_shows_notices():
+    guide = GamepadGuide("steering", window=True, realtime_factor=10.0, countdown=0)
+    env = short("overtake", 0.4)
+    pygame.event.clear()
+    pygame.event.post(pygame.event.Event(pygame.JOYBUTTONDOWN, joy=0, instance_id=0, button=3))
+    _, summary = run_episode(env, guide, 0, seed=2)
+    assert summary.steps == 2 and summary.guide_settings["profile"] == "gamepad"
+    pygame.event.post(pygame.event.Event(pygame.JOYBUTTONDOWN, joy=0, instance_id=0, button=3))
+    assert guide.review(summary) is True
+    before = pygame.surfarray.array3d(guide.window.screen).astype(float)
+    guide.notice("learning: 40 updates ...")
+    assert pygame.display.get_caption()[0].endswith("learning")
+    after = pygame.surfarray.array3d(guide.window.screen).astype(float)
+    assert after[:960].mean() < before[:960].mean()  # the view is dimmed under the notice

@@ -88,7 +88,7 @@ def test_append_and_schema_mismatch(tmp_path):
     assert dataset.meta.total_episodes == 2
     assert sorted(set(int(e) for e in dataset.hf_dataset["episode_index"])) == [0, 1]
     before = sorted((p.relative_to(root), p.stat().st_size) for p in root.rglob("*") if p.is_file())
-    with pytest.raises(DatasetError, match="action|scenario"):
+    with pytest.raises(DatasetError, match="action|scenario|observation.image"):
         record(RecordConfig(scenario="left_turn", episodes=1, dataset=str(root)))
     after = sorted((p.relative_to(root), p.stat().st_size) for p in root.rglob("*") if p.is_file())
     assert before == after, "a refused recording writes nothing"

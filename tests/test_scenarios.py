@@ -28,7 +28,9 @@ def test_env_checker_passes(env_id):
 def test_observation_is_camera_and_documented_state(env_id):
     env = gym.make(env_id)
     obs, info = env.reset(seed=3)
-    assert obs["image"].shape == (45, 80, 3) and obs["image"].dtype == np.uint8
+    camera = env.unwrapped.camera
+    assert obs["image"].shape == (camera.height, camera.width, 3)
+    assert obs["image"].dtype == np.uint8
     assert obs["state"].shape == (len(STATE_FIELDS),) and obs["state"].dtype == np.float32
     assert obs["image"].std() > 0, "the camera renders a scene, not a blank frame"
     assert env.observation_space.contains(obs)
@@ -94,7 +96,8 @@ def test_blind_spot_hides_its_region_and_nothing_else(env_id, mode):
     blind = frame_after_20_steps(gym.make(env_id, blind_spot=mode))
     camera = gym.make(env_id).unwrapped.camera
     x0, y0, x1, y1 = camera.blind_spot
-    region = (slice(int(y0 * 45), int(y1 * 45)), slice(int(x0 * 80), int(x1 * 80)))
+    h, w = camera.height, camera.width
+    region = (slice(int(y0 * h), int(y1 * h)), slice(int(x0 * w), int(x1 * w)))
     fill = (0, 0, 0) if mode == "black" else camera.empty_colour
     assert (blind[region] == np.array(fill, np.uint8)).all()
     assert (plain[region] != np.array(fill, np.uint8)).any(), "the region shows something"
@@ -112,14 +115,15 @@ def test_the_road_users_blind_spot_drops_road_users_and_keeps_the_road(env_id, m
     assert base.blind_spot == "road_users"
     camera = base.camera
     x0, y0, x1, y1 = camera.blind_spot
-    region = (slice(int(y0 * 45), int(y1 * 45)), slice(int(x0 * 80), int(x1 * 80)))
+    h, w = camera.height, camera.width
+    region = (slice(int(y0 * h), int(y1 * h)), slice(int(x0 * w), int(x1 * w)))
     env.reset(seed=5)
     for _ in range(20):  # into the intersection, where the left-turn region shows road
         env.step(np.array([0.6 if env_id == IDS[1] else 0.0]))
     other = next(v for v in base.road.vehicles if v is not base.vehicle)
     # put a car where the region shows: its centre at the region's middle, in world metres
-    centre_px = np.array([(x0 + x1) / 2 * 80, (y0 + y1) / 2 * 45])
-    ego_px = np.array([camera.centering[0] * 80, camera.centering[1] * 45])
+    centre_px = np.array([(x0 + x1) / 2 * w, (y0 + y1) / 2 * h])
+    ego_px = np.array([camera.centering[0] * w, camera.centering[1] * h])
     other.position = base.vehicle.position + (centre_px - ego_px) / camera.scaling
     other.heading = base.vehicle.heading
     blind = base.camera_image()
