@@ -26,7 +26,8 @@ $(STAMP): pyproject.toml
 ## The main job: the quick end-to-end pipeline on Overtake (record demonstrations with the
 ## surrogate human, pretrain PTA, fine-tune with PTA-RLHG, test protocol, report), on a local Ray.
 demo: install
-	$(PY) -m evaluation.study --profile=demo --device=$(DEVICE)
+	$(PY) -m evaluation.study --profile=demo --device=$(DEVICE) \
+		$(if $(filter command line,$(origin SCENARIO)),--scenarios='[$(SCENARIO)]')
 
 ## The whole study as a resumable Ray sweep (RAY_ADDRESS=... for a cluster):
 ## make reproduce PROFILE=quick|paper

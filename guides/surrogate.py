@@ -18,6 +18,9 @@ from scenarios.experts import make_expert
 class SurrogateConfig:
     """When the surrogate takes over from the agent, and how human-like it is."""
 
+    perception: str = "full"
+    """What its expert decides from: full (every road user) or camera (only what the ego's
+    camera frame shows; ``scenarios.experts.PERCEPTIONS``)."""
     ttc_threshold: float = 1.5
     """Danger: take over when the time to collision falls below this [s]."""
     lateral_limit: float = 1.6
@@ -54,7 +57,7 @@ class SurrogateHuman:
 
     def __init__(self, scenario: str, config: SurrogateConfig | None = None) -> None:
         self.config = config or SurrogateConfig()
-        self.expert = make_expert(scenario)
+        self.expert = make_expert(scenario, perception=self.config.perception)
         self.rng = np.random.default_rng(self.config.seed)
         self.reset(0)
 

@@ -247,3 +247,12 @@ def test_a_gamepad_button_starts_and_keeps_and_the_window_shows_notices():
     assert pygame.display.get_caption()[0].endswith("learning")
     after = pygame.surfarray.array3d(guide.window.screen).astype(float)
     assert after[:960].mean() < before[:960].mean()  # the view is dimmed under the notice
+
+
+def test_the_surrogates_expert_decides_from_the_configured_perception():
+    for scenario in ("overtake", "left_turn"):
+        guide = SurrogateHuman(scenario, SurrogateConfig(perception="camera"))
+        assert guide.expert.perception == "camera"
+        assert SurrogateHuman(scenario).expert.perception == "full"
+    with pytest.raises(ValueError, match="perception must be one of"):
+        SurrogateHuman("left_turn", SurrogateConfig(perception="lidar"))
