@@ -48,7 +48,7 @@ from pipeline.offline_data import (
 from pipeline.protocol import check_training_seed, checkpoint_folder, frame_options
 from pipeline.replay import ReplayBuffer
 from pipeline.rollout import run_episode
-from pipeline.session import make_guide, make_training_env, write_card
+from pipeline.session import guide_of, make_training_env, write_card
 from pipeline.writer import EpisodeWriter, journal_dir
 from policies.checkpoint import CheckpointError, load_policy, load_training_state, save_pretrained
 from policies.config import PolicyConfig
@@ -374,18 +374,7 @@ class Session:
         )
         self.base = self.env.unwrapped
         fps = self.base.config["policy_frequency"]
-        self.guide = (
-            make_guide(
-                config.scenario,
-                config.guide,
-                config.surrogate,
-                config.gamepad_profile,
-                config.realtime_factor,
-                config.countdown,
-            )
-            if method.guidance
-            else None
-        )
+        self.guide = guide_of(config) if method.guidance else None
         dataset = Path(config.dataset)
         features = scenario_features(self.env)
         self.writer = EpisodeWriter(dataset, f"local/{dataset.name}", fps, features, self.base.TASK)

@@ -31,7 +31,7 @@ from guides import SessionEnded, SurrogateConfig
 from pipeline.dataset import scenario_features
 from pipeline.mcap_log import McapLog
 from pipeline.rollout import run_episode
-from pipeline.session import make_guide, make_training_env, write_card
+from pipeline.session import guide_of, make_training_env, write_card
 from pipeline.writer import EpisodeWriter
 from scenarios import ENV_IDS
 
@@ -73,14 +73,7 @@ class RecordConfig:
 
 def record(config: RecordConfig) -> dict:
     _check(config)
-    guide = make_guide(
-        config.scenario,
-        config.guide,
-        config.surrogate,
-        config.gamepad_profile,
-        config.realtime_factor,
-        config.countdown,
-    )
+    guide = guide_of(config)
     env = make_training_env(
         config.scenario, config.density, config.rear_vacancy, config.density_low
     )

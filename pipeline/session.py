@@ -59,6 +59,20 @@ def make_guide(
     raise ValueError(f"unknown guide {guide!r}; choose one of {[*GUIDES, 'g29']}")
 
 
+def guide_of(config) -> Guide:
+    """:func:`make_guide` from a stage's config (recording's or fine-tuning's): its
+    ``scenario``, ``guide``, ``surrogate``, ``gamepad_profile``, ``realtime_factor`` and
+    ``countdown``."""
+    return make_guide(
+        config.scenario,
+        config.guide,
+        config.surrogate,
+        config.gamepad_profile,
+        config.realtime_factor,
+        config.countdown,
+    )
+
+
 def write_card(root: Path, scenario: str, task: str) -> None:
     rows = []
     path = root / "meta" / "pta_episodes.jsonl"
