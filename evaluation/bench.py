@@ -35,7 +35,7 @@ class BenchConfig:
     seed: int = 0
     """Reset seed of the first episode of each run."""
     json: str | None = "outputs/bench/simulator.json"
-    """Where to write the results (None: print only)."""
+    """Where to write the results (None - print only)."""
 
 
 def camera_observation(camera) -> dict:

@@ -41,15 +41,15 @@ class EvaluateConfig:
     checkpoint: str = "outputs/overtake/pta-bc"
     """Run folder, checkpoint folder or Hub id of any policy of the project."""
     scenario: str | None = None
-    """Scenario to test in (default: the checkpoint's); another one is an error."""
+    """Scenario to test in (default - the checkpoint's); another one is an error."""
     episodes: int = 50
-    """Test episodes per evaluation seed (the paper: 50)."""
+    """Test episodes per evaluation seed (the paper - 50)."""
     seeds: int = 3
     """Evaluation seeds; each gets its own disjoint block of reset seeds and densities."""
     density_low: float = 0.6
-    """Lowest traffic density, as a fraction of training (paper: 60%)."""
+    """Lowest traffic density, as a fraction of training (the paper - 0.6)."""
     density_high: float = 0.8
-    """Highest traffic density (paper: 80%)."""
+    """Highest traffic density (the paper - 0.8)."""
     blind_spot: str = TEST_BLIND_SPOT
     """The camera's blind spot (paper V-A): road_users (the protocol's: road users in the region
     are not perceived, the road is), empty (nothing perceived there: the bare surface), black (a

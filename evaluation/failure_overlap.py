@@ -28,7 +28,7 @@ class OverlapConfig:
     runs: list[str] = field(default_factory=list)
     """Evaluation folders (each with its ``episodes.csv``) of the same test episodes."""
     out: str | None = None
-    """Also write the counts as JSON here (default: print only)."""
+    """Also write the counts as JSON here (default - print only)."""
 
 
 def read_outcomes(run: str) -> dict[tuple[int, float], str]:

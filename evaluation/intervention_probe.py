@@ -45,7 +45,7 @@ class ProbeConfig:
     episodes: int = 40
     """Episodes per checkpoint (the same reset seeds for each)."""
     exploration_noise: float = TD3Config.exploration_noise
-    """Std of the agent's action noise, as while fine-tuning (0: the deterministic policy)."""
+    """Std of the agent's action noise, as while fine-tuning (0 - the deterministic policy)."""
     density: float = 1.0
     """Traffic density (fine-tuning's)."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
@@ -53,7 +53,7 @@ class ProbeConfig:
     threads: int = 1
     """torch CPU threads."""
     out: str | None = None
-    """JSON file for the results (default: print only)."""
+    """JSON file for the results (default - print only)."""
 
 
 def probe(config: ProbeConfig) -> list[dict]:

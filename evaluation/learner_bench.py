@@ -36,13 +36,13 @@ class LearnerBenchConfig:
     repeats: int = 5
     """Timed runs per measurement; the median is reported."""
     batch: int = 128
-    """Minibatch size (Table I: 128)."""
+    """Minibatch size (Table I - 128)."""
     seconds: float = 2.5
     """Approximate length of one timed run."""
     keep_freed_memory: bool = True
     """Apply :func:`policies.cpu.keep_freed_memory` first, as the training programs do."""
     json: str | None = "outputs/bench/learner.json"
-    """Where to write the results (None: print only)."""
+    """Where to write the results (None - print only)."""
 
 
 def random_batch(config: PolicyConfig, size: int, generator: torch.Generator) -> dict:
@@ -75,7 +75,7 @@ class Run:
     calls_per_s: float
     page_faults_per_call: float
     other_cores: float | None
-    """CPU cores other processes kept busy meanwhile: above ~0.05 the run was disturbed."""
+    """CPU cores other processes kept busy meanwhile - above ~0.05 the run was disturbed."""
 
 
 def timed_run(step: Callable[[], object], seconds: float, warmup: int = 3) -> Run:

@@ -36,11 +36,11 @@ class ExpertSettings:
     """``OvertakeExpert``'s constructor options; the defaults are the demonstrator's."""
 
     front_margin: float = 6.0
-    """Gap to the next lane's leader: at least this [m] ..."""
+    """Gap to the next lane's leader - at least this [m] ..."""
     front_headway: float = 1.5
     """... plus this [s] x the closing speed."""
     rear_margin: float = 5.0
-    """Gap to the next lane's follower: at least this [m] ..."""
+    """Gap to the next lane's follower - at least this [m] ..."""
     rear_headway: float = 1.5
     """... plus this [s] x the follower's closing speed."""
 
@@ -68,13 +68,13 @@ class PerceptionBoundConfig:
     density_high: float = 0.8
     """Highest test density."""
     blind_spot: str = TEST_BLIND_SPOT
-    """The camera's blind spot: road_users (the protocol's), empty, black or none."""
+    """The camera's blind spot - road_users (the protocol's), empty, black or none."""
     perceptions: list[str] = field(default_factory=lambda: list(PERCEPTIONS))
-    """Which perceptions to drive with: full, camera."""
+    """Which perceptions to drive with - full, camera."""
     expert: ExpertSettings = field(default_factory=ExpertSettings)
-    """Overtaking: the expert's gap acceptance (``--expert.rear_margin=3``, ...)."""
+    """Overtaking - the expert's gap acceptance (``--expert.rear_margin=3``, ...)."""
     left_turn_expert: LeftTurnExpertSettings = field(default_factory=LeftTurnExpertSettings)
-    """Left turn: the expert's speed and look-ahead (``--left_turn_expert.horizon=5``, ...)."""
+    """Left turn - the expert's speed and look-ahead (``--left_turn_expert.horizon=5``, ...)."""
     out: str = "outputs/eval/perception-bound"
     """Folder for metrics.json and episodes.csv."""
 

@@ -69,14 +69,14 @@ class ReportConfig:
     out: str = "reports/latest"
     """Folder for report.md and the figures."""
     final_episodes: int | None = None
-    """Episodes at the end of each fine-tuning run for the box and bar plots (default: the
+    """Episodes at the end of each fine-tuning run for the box and bar plots (default - the
     run's unguided tail, as recorded in its run.json)."""
     smooth: int = 10
     """Moving-average window (episodes) of the training curves."""
     title: str = "PTA-RLHG study"
     """Report heading."""
     profile: str | None = None
-    """Study profile named in the report (default: read from ``study.json`` under ``runs``)."""
+    """Study profile named in the report (default - read from ``study.json`` under ``runs``)."""
 
 
 @dataclass

@@ -64,9 +64,9 @@ class Profile:
     baselines: tuple[str, ...] = ("bc", "tebc")
     """Behaviour-cloning policies tested beside the RL methods."""
     rear_vacancy: float = 0.0
-    """Overtaking's ``--rear_vacancy`` for recording and fine-tuning (0: the fixed traffic)."""
+    """Overtaking's ``--rear_vacancy`` for recording and fine-tuning (0 - the fixed traffic)."""
     finetune_density_low: float | None = None
-    """Fine-tuning's ``--density_low`` (None: every episode at density 1). The demonstrations
+    """Fine-tuning's ``--density_low`` (None - every episode at density 1). The demonstrations
     stay at density 1, the reference of the test's 60-80%."""
 
     def traffic_options(self, scenario: str, stage: str) -> list[str]:
@@ -98,33 +98,33 @@ class StudyConfig:
     profile: str = "quick"
     """paper, quick or demo (see PROFILES)."""
     root: str | None = None
-    """Folder of the study's runs (default: outputs/study-<profile>)."""
+    """Folder of the study's runs (default - outputs/study-<profile>)."""
     datasets: str | None = None
-    """Folder of its datasets (default: datasets/study-<profile>)."""
+    """Folder of its datasets (default - datasets/study-<profile>)."""
     scenarios: list[str] | None = None
-    """Only these scenarios (default: the profile's)."""
+    """Only these scenarios (default - the profile's)."""
     methods: list[str] | None = None
-    """Only these RL methods (default: the profile's); pretrained ones bring their BC stage."""
+    """Only these RL methods (default - the profile's); pretrained ones bring their BC stage."""
     baselines: list[str] | None = None
-    """Only these behaviour-cloning baselines, of bc and tebc (default: the profile's)."""
+    """Only these behaviour-cloning baselines, of bc and tebc (default - the profile's)."""
     seeds: list[int] | None = None
-    """Only these training seeds (default: the profile's)."""
+    """Only these training seeds (default - the profile's)."""
     episodes: int | None = None
-    """Fine-tuning episodes per run (default: the profile's)."""
+    """Fine-tuning episodes per run (default - the profile's)."""
     demos: int | None = None
-    """Demonstration episodes (default: the profile's)."""
+    """Demonstration episodes (default - the profile's)."""
     bc_steps: int | None = None
-    """Behaviour-cloning steps (default: the profile's)."""
+    """Behaviour-cloning steps (default - the profile's)."""
     test_episodes: int | None = None
-    """Test episodes per evaluation seed (default: the profile's)."""
+    """Test episodes per evaluation seed (default - the profile's)."""
     test_seeds: int | None = None
-    """Evaluation seeds (default: the profile's)."""
+    """Evaluation seeds (default - the profile's)."""
     extra_blind_spots: list[str] | None = None
     """Blind-spot modes tested besides the protocol's (default: the profile's; ``[]``: none)."""
     cpus: int | None = None
-    """CPUs of the local Ray (default: all); ignored when RAY_ADDRESS names a cluster."""
+    """CPUs of the local Ray (default - all); ignored when RAY_ADDRESS names a cluster."""
     device: str = "auto"
-    """Where each trial's networks run: auto (CUDA when available), cpu or cuda."""
+    """Where each trial's networks run - auto (CUDA when available), cpu or cuda."""
     progress_every: float = 60.0
     """Seconds between the lines that show each running trial's progress."""
     report: bool = True
@@ -140,9 +140,9 @@ class Trial:
     command: list[str]
     needs: list[str] = field(default_factory=list)
     resumable: bool = False
-    """Fine-tuning: continue from the checkpoint instead of starting again."""
+    """Fine-tuning - continue from the checkpoint instead of starting again."""
     clears: list[Path] = field(default_factory=list)
-    """What a fresh (not resumed) run deletes first (default: ``folder``)."""
+    """What a fresh (not resumed) run deletes first (default - ``folder``)."""
 
     @property
     def done(self) -> bool:

@@ -72,14 +72,14 @@ class EpisodeView:
     policy_action: np.ndarray
     """(T,) the agent's proposal (equal to ``action`` where the agent drove)."""
     is_intervention: np.ndarray
-    """(T,) bool: the guide was in control."""
+    """(T,) bool - the guide was in control."""
     outcome: str
     """A key of :data:`OUTCOME_COLOURS`."""
     fps: int = 5
     action_name: str = "action"
     driver_label: str = "driver's view"
     final_driver: np.ndarray | None = None
-    """The view after the last step (test videos: the crash itself), for the closing frames."""
+    """The view after the last step (test videos - the crash itself), for the closing frames."""
 
     def __len__(self) -> int:
         return len(self.action)

@@ -13,7 +13,7 @@ class GuideDecision:
     """What a guide does at one step."""
 
     takeover: bool
-    """The paper's ``I(s_t)``: the guide is in control this step."""
+    """The paper's ``I(s_t)`` - the guide is in control this step."""
     action: np.ndarray
     """The guide's action ``a_H``, shape (1,), in [-1, 1] (meaningful when ``takeover``)."""
     reason: str | None = None
@@ -32,10 +32,10 @@ class Guide(Protocol):
     is_surrogate: bool
     """True when a scripted stand-in, not a person, is guiding."""
     realtime: bool
-    """True when a person drives: ``run_episode`` then steps the scenario at its policy
+    """True when a person drives - ``run_episode`` then steps the scenario at its policy
     frequency in wall-clock time (times ``realtime_factor``); False runs as fast as it can."""
     realtime_factor: float
-    """Wall-clock speed of a paced episode: 1 = real time, 0.5 = half speed."""
+    """Wall-clock speed of a paced episode - 1 = real time, 0.5 = half speed."""
     settings: dict
     """What the dataset card and the MCAP log record about the guide (``{}`` for the surrogate)."""
 

@@ -136,11 +136,11 @@ class Status:
     """What the heads-up display shows."""
 
     kind: str
-    """Which guide: keyboard or gamepad."""
+    """Which guide - keyboard or gamepad."""
     you_drive: bool
     """The person is in control this step."""
     demonstration: bool
-    """No agent: the person drives the whole episode."""
+    """No agent - the person drives the whole episode."""
     interventions: int
     """Takeovers so far in this episode."""
     episode: int

@@ -27,7 +27,7 @@ class Axis:
     rest: float = 0.0
     """Raw value when the input is released (0 for a stick, +1 for G29 pedals)."""
     full: float = 1.0
-    """Raw value at full deflection (for pedals: fully pressed)."""
+    """Raw value at full deflection (for pedals - fully pressed)."""
     deadzone: float = 0.08
     """Fraction of the travel ignored around the rest value."""
 

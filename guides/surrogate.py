@@ -19,20 +19,20 @@ class SurrogateConfig:
     """When the surrogate takes over from the agent, and how human-like it is."""
 
     perception: str = "full"
-    """What its expert decides from: full (every road user) or camera (only what the ego's
+    """What its expert decides from - full (every road user) or camera (only what the ego's
     camera frame shows; ``scenarios.experts.PERCEPTIONS``)."""
     ttc_threshold: float = 1.5
-    """Danger: take over when the time to collision falls below this [s]."""
+    """Danger - take over when the time to collision falls below this [s]."""
     lateral_limit: float = 1.6
-    """Danger (overtaking): imminent route-off when |lateral offset| from the lane centre is
+    """Danger (overtaking) - imminent route-off when |lateral offset| from the lane centre is
     above this while the expert does not want to change lane here [m]."""
     heading_limit: float = 0.25
-    """Danger: imminent route-off when |heading error| exceeds this [rad]."""
+    """Danger - imminent route-off when |heading error| exceeds this [rad]."""
     danger_disagreement: float = 0.2
     """In danger, take over only if the agent's action is this far from the expert's (a person
     does not grab the wheel while the agent is already doing the right thing)."""
     disagreement: float = 0.5
-    """Disagreement: |expert action - agent action| above this counts as disagreeing."""
+    """Disagreement - |expert action - agent action| above this counts as disagreeing."""
     disagreement_steps: int = 3
     """Take over after this many consecutive disagreeing steps."""
     reaction_delay: int = 1
@@ -42,7 +42,7 @@ class SurrogateConfig:
     action_noise: float = 0.05
     """Std of Gaussian noise on the surrogate's action (a person is not a controller)."""
     fatigue: float = 1.0
-    """Willingness to take over is ``fatigue ** episode`` (1.0: never tires)."""
+    """Willingness to take over is ``fatigue ** episode`` (1.0 - never tires)."""
     seed: int = 0
     """Seed of the noise and fatigue draws."""
 

@@ -71,7 +71,7 @@ SCRATCH_ACTOR_LR = 2e-4
 @dataclass(frozen=True)
 class Method:
     policy: str
-    """Actor: pta (Transformer) or cnn."""
+    """Actor - pta (Transformer) or cnn."""
     pretrained: bool
     """Start from a behaviour-cloned actor (``--init``) with the fine-tuning actor lr
     (:data:`FINETUNE_ACTOR_LR`)."""
@@ -107,34 +107,35 @@ class FinetuneConfig:
     scenario: str = "overtake"
     """overtake or left_turn."""
     method: str = "pta-rlhg"
-    """One of METHODS: pta-rlhg, pta-rl, pa-rlhg, hug-rl, rlfd, td3."""
+    """One of METHODS - pta-rlhg, pta-rl, pa-rlhg, hug-rl, rlfd, td3."""
     init: str | None = None
     """Behaviour-cloned actor (run folder, checkpoint folder or Hub id); pretrained methods only."""
     dataset: str | None = None
-    """LeRobot dataset the run's episodes are appended to, created if missing (default: one of
+    """LeRobot dataset the run's episodes are appended to, created if missing (default - one of
     the run's own, ``datasets/<scenario>-<method>-s<seed>``)."""
     demonstrations: str | None = None
     """Demonstrations (read only) that rlfd and the pretrained guided methods preload into the
     replay buffer."""
     append_to_demos: bool = False
-    """Allow ``dataset`` to hold demonstrations: the run's episodes then join them, and a later
+    """Allow ``dataset`` to hold demonstrations - the run's episodes then join them, and a later
     pretraining on that dataset clones them too (refused unless set)."""
     out: str = "outputs/overtake/pta-rlhg-s0"
-    """Run folder: checkpoint, episodes.csv, TensorBoard, run.json."""
+    """Run folder - checkpoint, episodes.csv, TensorBoard, run.json."""
     episodes: int = 500
-    """Training episodes (Table I: 500)."""
+    """Training episodes (Table I - 500)."""
     seed: int = 0
     """Seeds networks, noise and replay; episode k is reset with seed ``1000 * (seed + 1) + k``."""
     guide: str = "surrogate"
-    """surrogate (scripted stand-in), keyboard or gamepad (a person)."""
+    """surrogate (scripted stand-in), keyboard, gamepad or g29 (a person; g29 - the gamepad guide
+    with the Logitech G29 profile)."""
     gamepad_profile: str = "gamepad"
-    """Axis mapping of the gamepad guide: gamepad or g29 (Logitech G29 wheel and pedals)."""
+    """Axis mapping of the gamepad guide - gamepad or g29 (Logitech G29 wheel and pedals)."""
     realtime_factor: float = 1.0
-    """A person's guided episodes run at this times real time (0.5: half speed)."""
+    """A person's guided episodes run at this times real time (0.5 - half speed)."""
     countdown: int = 3
     """Seconds of countdown before each of a person's guided episodes."""
     unguided_episodes: int | None = None
-    """Final episodes without guidance (default: 100, or the last fifth of shorter runs)."""
+    """Final episodes without guidance (default - 100, or the last fifth of shorter runs)."""
     penalty: float = 1.0
     """r_penalty of Eq. 16, subtracted on the first step of each intervention."""
     random_steps: int = 500
@@ -142,7 +143,7 @@ class FinetuneConfig:
     learning_starts: int = 256
     """Transitions in the buffer before updates start."""
     updates_per_step: int = 1
-    """Gradient updates per environment step, run after each episode (1: one per step, as
+    """Gradient updates per environment step, run after each episode (1 - one per step, as
     TD3; more trains the networks harder on the same episodes)."""
     checkpoint_every: int = 25
     """Episodes between checkpoints (one is always written at the end)."""
@@ -153,14 +154,14 @@ class FinetuneConfig:
     threads: int = 2
     """torch CPU threads."""
     device: str = "auto"
-    """Where the networks learn: auto (CUDA when available), cpu or cuda."""
+    """Where the networks learn - auto (CUDA when available), cpu or cuda."""
     density: float = 1.0
     """Training traffic density."""
     rear_vacancy: float = 0.0
-    """Overtaking: chance that each car coming from behind is left out of an episode (the
+    """Overtaking - chance that each car coming from behind is left out of an episode (the
     scenario's ``rear_vacancy``; 0, the default, keeps the fixed counts of the study)."""
     density_low: float | None = None
-    """Varied traffic: each episode draws its density uniformly in [density_low, density] from
+    """Varied traffic - each episode draws its density uniformly in [density_low, density] from
     its seed; None, the default, keeps every episode at ``density``."""
     reward: RewardConfig = field(default_factory=RewardConfig)
     """Reward constants of the online episodes (``--reward.wrong_destination=-10``, ...); the
@@ -175,7 +176,7 @@ class FinetuneConfig:
     actor_warmup: int = 2000
     """Critic-only updates before a pretrained actor is fine-tuned (0 for from-scratch methods)."""
     actor_lr: float | None = None
-    """Actor learning rate (default: FINETUNE_ACTOR_LR = 2e-5 for a pretrained actor, Table I's
+    """Actor learning rate (default - FINETUNE_ACTOR_LR = 2e-5 for a pretrained actor, Table I's
     2e-4 from scratch; Table I's fine-tuning value is 2e-6)."""
     td3: TD3Config = field(default_factory=TD3Config)
     """The other TD3 hyperparameters (Table I); ``td3.actor_lr`` is replaced by ``actor_lr``."""

@@ -35,12 +35,12 @@ class Transitions:
     reward: np.ndarray
     """(N,) float32 environment reward r_t."""
     done: np.ndarray
-    """(N,) bool: the episode terminated at this step (collision, success, route-off...)."""
+    """(N,) bool - the episode terminated at this step (collision, success, route-off...)."""
     bootstrap: np.ndarray
-    """(N,) bool: s_{t+1} is known, or not needed (terminal); False only on the last step of an
+    """(N,) bool - s_{t+1} is known, or not needed (terminal); False only on the last step of an
     episode cut by its time limit, whose next observation lerobot does not store."""
     is_intervention: np.ndarray
-    """(N,) bool: the guide was in control, I(s_t)."""
+    """(N,) bool - the guide was in control, I(s_t)."""
     policy_action: np.ndarray
     """(N, A) float32 what the agent proposed, a_RL."""
     episode_index: np.ndarray

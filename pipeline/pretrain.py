@@ -42,11 +42,11 @@ class PretrainConfig:
     dataset: str = "datasets/overtake-demos"
     """LeRobot dataset recorded by ``make record`` (its scenario is read from its task)."""
     policy: str = "pta"
-    """pta (TEBC: the Transformer-enabled actor) or cnn (the BC baseline)."""
+    """pta (TEBC - the Transformer-enabled actor) or cnn (the BC baseline)."""
     out: str = "outputs/overtake/pta-bc"
-    """Run folder: checkpoint, loss curves, evaluation."""
+    """Run folder - checkpoint, loss curves, evaluation."""
     steps: int = 4000
-    """Gradient steps (4000 x 128 samples: about 3 min for PTA on 2 cores)."""
+    """Gradient steps (4000 x 128 samples - about 3 min for PTA on 2 cores)."""
     batch_size: int = 128
     """Samples per step."""
     lr: float = 2e-4
@@ -62,9 +62,9 @@ class PretrainConfig:
     threads: int = 2
     """torch CPU threads."""
     device: str = "auto"
-    """Where the actor learns: auto (CUDA when available), cpu or cuda."""
+    """Where the actor learns - auto (CUDA when available), cpu or cuda."""
     shift: int = 4
-    """Random translation of the training frames by up to this many pixels (0: none). Not in the
+    """Random translation of the training frames by up to this many pixels (0 - none). Not in the
     paper: with 20 demonstrations the actor otherwise memorises exact pixel positions."""
     keep_best: bool = True
     """Save the weights of the lowest validation loss seen (early stopping), not the last ones."""

@@ -53,20 +53,21 @@ class RecordConfig:
     density: float = 1.0
     """Traffic density (fraction of training traffic)."""
     rear_vacancy: float = 0.0
-    """Overtaking: chance that each car coming from behind is left out of an episode (the
+    """Overtaking - chance that each car coming from behind is left out of an episode (the
     scenario's ``rear_vacancy``; 0, the default, keeps the fixed counts of the study)."""
     density_low: float | None = None
-    """Varied traffic: each episode draws its density uniformly in [density_low, density] from
+    """Varied traffic - each episode draws its density uniformly in [density_low, density] from
     its seed (the scenario's ``density_low``); None, the default, keeps every episode at
     ``density``."""
     gamepad_profile: str = "gamepad"
-    """Axis mapping of the gamepad guide: gamepad or g29 (Logitech G29 wheel and pedals)."""
+    """Axis mapping of the gamepad guide - gamepad or g29 (Logitech G29 wheel and pedals)."""
     realtime_factor: float = 1.0
-    """A person's episodes run at this times real time (0.5: half speed); not the surrogate's."""
+    """A person's episodes run at this times real time (0.5 - half speed); not the surrogate's."""
     countdown: int = 3
     """Seconds of countdown after a person presses Space, before each episode starts."""
     duration: float | None = None
-    """Simulated seconds per episode (None: the scenario's own, 15 s overtaking, 35 s left turn)."""
+    """Simulated seconds per episode (None - the scenario's own, 15 s overtaking, 35 s left
+    turn)."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     """How the surrogate human behaves."""
 

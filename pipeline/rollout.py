@@ -40,9 +40,9 @@ class EpisodeSummary:
     intervened_steps: int = 0
     reasons: dict = field(default_factory=dict)
     wall_s: float = 0.0
-    """Wall-clock seconds from the first step to the end (paced episodes: steps / 5 Hz)."""
+    """Wall-clock seconds from the first step to the end (paced episodes - steps / 5 Hz)."""
     guide_settings: dict = field(default_factory=dict)
-    """The guide's settings (a person's: realtime_factor, profile, ...; empty otherwise)."""
+    """The guide's settings (a person's - realtime_factor, profile, ...; empty otherwise)."""
 
 
 class Pacer:

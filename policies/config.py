@@ -27,7 +27,7 @@ class PolicyConfig:
     kind: str = "pta"
     """pta (Transformer-enabled actor) or cnn (the same encoder and decoder, no Transformer)."""
     scenario: str = "overtake"
-    """Scenario the policy drives: overtake (action = steering) or left_turn (action = pedal).
+    """Scenario the policy drives - overtake (action = steering) or left_turn (action = pedal).
     A label checked against the simulator by the pipeline, not here: policies know no simulator."""
     action_dim: int = 1
     """Size of the action vector, every entry in [-1, 1]."""
@@ -44,7 +44,7 @@ class PolicyConfig:
     strides: tuple[int, int] = (5, 2)
     """Strides of the two convolutions."""
     d_model: int = 32
-    """Token width D_f: output channels of the second convolution, kept through the Transformer."""
+    """Token width D_f - output channels of the second convolution, kept through the Transformer."""
     heads: int = 4
     """Attention heads h (the paper's 4)."""
     layers: int = 1

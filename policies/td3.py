@@ -35,7 +35,7 @@ class TD3Config:
     tau: float = 1e-3
     """Soft target update factor (Table I)."""
     actor_lr: float = 2e-4
-    """Actor learning rate: Table I gives 2e-4 from scratch, 2e-6 when fine-tuning a BC actor."""
+    """Actor learning rate - Table I gives 2e-4 from scratch, 2e-6 when fine-tuning a BC actor."""
     critic_lr: float = 5e-4
     """Critic learning rate (Table I, both settings)."""
     lr_decay: float = 0.996
@@ -43,7 +43,7 @@ class TD3Config:
     policy_noise: float = 0.2
     """sigma of the target policy smoothing noise (Eq. 9)."""
     noise_clip: float = 0.5
-    """c: the smoothing noise is clipped to [-c, c] (Eq. 9)."""
+    """c - the smoothing noise is clipped to [-c, c] (Eq. 9)."""
     policy_delay: int = 2
     """Critic updates per actor and target update."""
     human_guidance: bool = True

@@ -14,21 +14,21 @@ class RewardConfig:
     """``r = r_success + r_collision + r_route-off + r_speed + r_comfort`` (paper IV-B-3)."""
 
     success: float = 10.0
-    """C1: reward on the step the destination is reached."""
+    """C1 - reward on the step the destination is reached."""
     collision: float = -10.0
-    """C2: reward on the step of a collision with a vehicle or pedestrian."""
+    """C2 - reward on the step of a collision with a vehicle or pedestrian."""
     route_off: float = -10.0
-    """C3: reward on the step the ego leaves the road or its route."""
+    """C3 - reward on the step the ego leaves the road or its route."""
     wrong_destination: float = 0.0
     """Reward on the step the ego reaches the destination line in the wrong lane (overtaking),
     counted in the ``route_off`` term: the route ends in lane 3. Not a constant of the paper's,
     which names no reward for it; 0 (the default) leaves it as the missed success alone."""
     speed_weight: float = 0.01
-    """w1: ``r_speed = w1 * v`` with v in m/s, every step."""
+    """w1 - ``r_speed = w1 * v`` with v in m/s, every step."""
     steering_comfort_weight: float = 0.2
-    """w2 (overtaking): ``r_comfort = -w2 * |steering command|``, command in [-1, 1]."""
+    """w2 (overtaking) - ``r_comfort = -w2 * |steering command|``, command in [-1, 1]."""
     acceleration_comfort_weight: float = 0.05
-    """w3 (left turn): ``r_comfort = -w3 * |longitudinal acceleration|`` in m/s^2."""
+    """w3 (left turn) - ``r_comfort = -w3 * |longitudinal acceleration|`` in m/s^2."""
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -47,9 +47,9 @@ class CameraConfig:
     centering: tuple[float, float] = (0.3, 0.5)
     """Where the ego sits in the image, as fractions of width and height."""
     blind_spot: tuple[float, float, float, float] = (0.0, 0.0, 0.25, 0.45)
-    """Region hidden when the blind spot is on: (x0, y0, x1, y1) as fractions of the image."""
+    """Region hidden when the blind spot is on - (x0, y0, x1, y1) as fractions of the image."""
     empty_colour: tuple[int, int, int] = (100, 100, 100)
-    """RGB of highway-env's bare world surface: what a hidden region shows in ``"empty"`` mode."""
+    """RGB of highway-env's bare world surface - what a hidden region shows in ``"empty"`` mode."""
 
 
 BLIND_SPOT_MODES = ("road_users", "empty", "black")

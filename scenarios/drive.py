@@ -26,7 +26,7 @@ DRIVERS = ("expert", "random", "zero")
 @dataclass
 class DriveConfig:
     scenario: str = "overtake"
-    """Which scenario: overtake or left_turn."""
+    """Which scenario - overtake or left_turn."""
     driver: str = "expert"
     """expert (scripted, reads the true state), random (uniform in [-1, 1]) or zero (no input)."""
     episodes: int = 50

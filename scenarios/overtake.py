@@ -41,11 +41,11 @@ class OvertakeTraffic:
     group_size: int = 2
     """Vehicles per slow group at density 1 (the leader is always there)."""
     lane2_windows: tuple = (((-45.0, -25.0), (15.0, 18.0)),)
-    """Lane-2 traffic at density 1: one vehicle per ((from, to) [m] from the ego, speeds [m/s]).
+    """Lane-2 traffic at density 1 - one vehicle per ((from, to) [m] from the ego, speeds [m/s]).
 
     It comes from behind and passes the ego while the ego waits behind the first group."""
     lane3_windows: tuple = (((-70.0, -35.0), (18.0, 22.0)), ((5.0, 35.0), (18.0, 22.0)))
-    """Lane-3 traffic at density 1, as ``lane2_windows``: fast vehicles the ego must merge with."""
+    """Lane-3 traffic at density 1, as ``lane2_windows`` - fast vehicles the ego must merge with."""
     truck_probability: float = 0.25
     """Chance that a generated vehicle is a truck rather than a car."""
 

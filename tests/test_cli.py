@@ -33,3 +33,26 @@ def test_help_lists_every_option(module, name, capsys):
     assert exit_.value.code == 0
     text = capsys.readouterr().out
     assert all(f"--{field}" in text for field in config_class.__dataclass_fields__)
+
+
+@pytest.mark.parametrize(("module", "name"), CONFIGS)
+def test_help_documents_every_option(module, name):
+    """draccus takes a docstring whose first line holds one colon for a field definition and
+    drops it; every option's help must survive that."""
+    import typing
+
+    from draccus.wrappers.docstring import get_attribute_docstring
+
+    config_class = getattr(importlib.import_module(module), name)
+    missing = []
+    stack = [(config_class, "")]
+    while stack:
+        cls, prefix = stack.pop()
+        hints = typing.get_type_hints(cls)
+        for field_name in cls.__dataclass_fields__:
+            if not get_attribute_docstring(cls, field_name).docstring_below:
+                missing.append(prefix + field_name)
+            kind = hints[field_name]
+            if isinstance(kind, type) and hasattr(kind, "__dataclass_fields__"):
+                stack.append((kind, f"{prefix}{field_name}."))
+    assert not missing, f"--help shows no text for {missing}"
