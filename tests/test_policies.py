@@ -210,3 +210,11 @@ def test_unknown_hub_repo_is_a_checkpoint_error(monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)  # "someone/policy" must not exist as a local path
     with pytest.raises(CheckpointError, match="could not fetch 'someone/policy' from the Hub"):
         load_policy("someone/policy")
+
+
+def test_to_pixels_leaves_a_float_state_as_it_was():
+    from policies.networks import to_pixels
+
+    state = torch.full((1, 2, 45, 80), 255.0)
+    pixels = to_pixels(state)
+    assert torch.all(state == 255.0) and torch.allclose(pixels, torch.ones_like(pixels))
