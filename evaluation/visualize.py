@@ -13,7 +13,6 @@ closing frames. The videos are H.264 (browser-playable), written with PyAV (a le
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +26,12 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.cli import one_line_errors
 from pipeline.dataset import total_episodes
-from pipeline.offline_data import assemble, decode_images, transitions_from_frames
+from pipeline.offline_data import (
+    assemble,
+    decode_images,
+    episode_summaries,
+    transitions_from_frames,
+)
 
 AGENT_COLOUR = (40, 110, 230)
 """RGB of the banner while the agent drives."""
@@ -208,15 +212,6 @@ def write_video(view: EpisodeView, path: Path) -> Path:
 
 
 # --- episodes of a dataset --------------------------------------------------------------------
-def _summaries(root: Path) -> dict[int, dict]:
-    """``meta/pta_episodes.jsonl`` by episode index (route-off vs wrong destination is there)."""
-    path = root / "meta" / "pta_episodes.jsonl"
-    if not path.exists():
-        return {}
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return {row["index"]: row for row in rows}
-
-
 def outcome_of(row: dict) -> str:
     """The outcome of an episode summary or evaluation row (booleans or their CSV strings)."""
 
@@ -299,7 +294,9 @@ def episode_from_dataset(root: Path, episode: int, repo_id: str | None = None) -
         action=steps.action[:, 0],
         policy_action=steps.policy_action[:, 0],
         is_intervention=steps.is_intervention,
-        outcome=_dataset_outcome(table, _summaries(root).get(episode)),
+        outcome=_dataset_outcome(
+            table, {r["index"]: r for r in episode_summaries(root)}.get(episode)
+        ),
         fps=int(dataset.meta.fps),
         action_name=(dataset.meta.features["action"].get("names") or ["action"])[0],
         driver_label="camera 80x45 (x6), as recorded",

@@ -312,9 +312,10 @@ def check_destination(config: FinetuneConfig, run_id: str) -> None:
     out, dataset = Path(config.out), Path(config.dataset)
     if not config.resume and ((out / CHECKPOINT).exists() or (out / "episodes.csv").exists()):
         raise FileExistsError(f"{out} holds a run already: pass --resume=true or another --out")
-    if not dataset.exists() and not journal_dir(dataset).exists():
+    if journal_dir(dataset).exists():
+        _flush_journal(config)  # a killed run's last episodes, and its dataset repaired
+    if not dataset.exists():
         return
-    _flush_journal(config)  # a killed run's last episodes, and its dataset repaired
     summaries = episode_summaries(dataset)
     if not config.resume and any(s.get("run") == run_id for s in summaries):
         raise FileExistsError(

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import gymnasium as gym
@@ -11,6 +10,7 @@ from guides import Guide, SurrogateConfig, SurrogateHuman
 from guides.gamepad import GamepadGuide
 from guides.keyboard import KeyboardGuide
 from pipeline.dataset import total_episodes
+from pipeline.offline_data import episode_summaries
 from scenarios import ENV_IDS
 from scenarios.config import RewardConfig
 
@@ -74,16 +74,9 @@ def guide_of(config) -> Guide:
 
 
 def write_card(root: Path, scenario: str, task: str) -> None:
-    rows = []
-    path = root / "meta" / "pta_episodes.jsonl"
-    if path.exists():
-        total = total_episodes(root)
-        by_index = {}
-        for line in path.read_text().splitlines():
-            if line.strip():
-                row = json.loads(line)
-                by_index[row["index"]] = row  # a replayed journal may repeat a row
-        rows = [by_index[i] for i in sorted(by_index) if i < total]
+    by_index = {row["index"]: row for row in episode_summaries(root)}  # a replay may repeat one
+    total = total_episodes(root)
+    rows = [by_index[i] for i in sorted(by_index) if i < total]
     guides = sorted({_guide_line(r) for r in rows})
     n = len(rows)
     success = sum(r["success"] for r in rows) / n if n else 0.0
