@@ -61,7 +61,7 @@ record: install
 mcap-summary: install
 	$(PY) -m pipeline.mcap_log $(LOG)
 
-## Behaviour cloning (POLICY=pta: TEBC, POLICY=cnn: BC):
+## Behaviour cloning (POLICY=pta: TEBC, POLICY=cnn: BC, POLICY=objects: the object-level actor):
 ## make pretrain DATASET=datasets/overtake-demos POLICY=pta OUT=outputs/overtake/pta-bc [STEPS=4000]
 POLICY ?= pta
 STEPS ?= 4000
@@ -78,9 +78,11 @@ INIT ?=
 RESUME ?= 0
 DEMOS ?= datasets/$(SCENARIO)-demos
 APPEND_TO_DEMOS ?= 0
+## OBSERVATION=objects fine-tunes the object-level actor (INIT from POLICY=objects).
+OBSERVATION ?= frames
 FT_EPISODES ?= $(if $(filter command line,$(origin EPISODES)),$(EPISODES),500)
 finetune: install
-	$(PY) -m pipeline.finetune --scenario=$(SCENARIO) --method=$(METHOD) $(if $(INIT),--init=$(INIT)) \
+	$(PY) -m pipeline.finetune --scenario=$(SCENARIO) --method=$(METHOD) --observation=$(OBSERVATION) $(if $(INIT),--init=$(INIT)) \
 		$(if $(filter command line,$(origin DATASET)),--dataset=$(DATASET)) --demonstrations=$(DEMOS) \
 		--episodes=$(FT_EPISODES) --seed=$(SEED) --guide=$(GUIDE) --realtime_factor=$(REALTIME) --device=$(DEVICE) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/$(SCENARIO)/$(METHOD)-s$(SEED)) \

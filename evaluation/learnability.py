@@ -164,7 +164,7 @@ def fit(learner: str, scenario: str, train: dict, y: np.ndarray, steps: int, see
         rows = torch.randint(0, len(targets), (128,), generator=generator)
         if learner == "frames":
             pixels = random_shift(to_pixels(inputs[0][rows]), 4, generator)
-            prediction = model.forward_pixels(pixels)
+            prediction = model.forward_prepared(pixels)
         else:
             prediction = model(inputs[0][rows], inputs[1][rows])
         loss = torch.mean((prediction - targets[rows]) ** 2)

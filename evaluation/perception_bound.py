@@ -53,6 +53,13 @@ class LeftTurnExpertSettings:
     """Speed it drives at [m/s]."""
     horizon: float = 6.5
     """How far ahead its rollouts look for a clear crossing [s]."""
+    margin: tuple[float, float] = (1.5, 0.8)
+    """Clearance it keeps to cars, along and across their footprint [m]."""
+    pedestrian_margin: float = 1.0
+    """Clearance it keeps to pedestrians [m]."""
+    prediction: str = "intent"
+    """What it predicts the others from - intent (their routes, target speeds and kerb pauses)
+    or visible (only what two frames show)."""
 
 
 @dataclass

@@ -68,6 +68,12 @@ class Profile:
     finetune_density_low: float | None = None
     """Fine-tuning's ``--density_low`` (None - every episode at density 1). The demonstrations
     stay at density 1, the reference of the test's 60-80%."""
+    object_scenarios: tuple[str, ...] = ()
+    """Scenarios whose policies read the object-level state: TEBC and every RL method on the
+    object-level actor (``--policy=objects``, ``--observation=objects``) instead of the frames."""
+
+    def observation(self, scenario: str) -> str:
+        return "objects" if scenario in self.object_scenarios else "frames"
 
     def traffic_options(self, scenario: str, stage: str) -> list[str]:
         """The training-traffic options of ``stage`` (record or finetune) for ``scenario``."""
@@ -86,11 +92,14 @@ PROFILES = {
                      test_seeds=1, extra_blind_spots=("none", "empty")),
     "demo": Profile(demos=20, bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
-                    baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5),
+                    baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5,
+                    object_scenarios=("left_turn",)),
 }  # fmt: skip
 """``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
 end-to-end pipeline on Overtake (``make demo``), on varied training traffic (docs/experiments.md,
-"varied training traffic" and "varied density in fine-tuning")."""
+"varied training traffic" and "varied density in fine-tuning"); on the left turn
+(``make demo SCENARIO=left_turn``) with the object-level actor (docs/experiments.md, "the left
+turn on object tokens")."""
 
 
 @dataclass
@@ -179,6 +188,12 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     unknown = set(profile.baselines) - set(BC_POLICIES)
     if unknown:
         raise ValueError(f"unknown baselines {sorted(unknown)}; choose from {list(BC_POLICIES)}")
+    on_objects = sorted(set(profile.scenarios) & set(profile.object_scenarios))
+    if on_objects and "bc" in profile.baselines:
+        raise ValueError(
+            f"bc (the CNN actor) has no object-level version, and {on_objects} run on objects: "
+            "leave bc out of --baselines or those scenarios out of --scenarios"
+        )
     root = Path(config.root or f"outputs/study-{config.profile}").resolve()
     datasets = Path(config.datasets or f"datasets/study-{config.profile}").resolve()
     return profile, root, datasets
@@ -233,10 +248,11 @@ def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> T
 
 def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Trial:
     folder = root / scenario / name
+    on_objects = profile.observation(scenario) == "objects"
     command = PYTHON + [
         "pipeline.pretrain",
         f"--dataset={demos}",
-        f"--policy={BC_POLICIES[name]}",
+        f"--policy={'objects' if on_objects else BC_POLICIES[name]}",
         f"--out={folder}",
         f"--steps={profile.bc_steps}",
         "--eval_episodes=0",
@@ -253,6 +269,7 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
         "pipeline.finetune",
         f"--scenario={scenario}",
         f"--method={method}",
+        f"--observation={profile.observation(scenario)}",
         f"--dataset={datasets / f'{scenario}-{method}-s{seed}'}",
         f"--demonstrations={datasets / f'{scenario}-demos'}",
         f"--episodes={profile.episodes}",

@@ -281,6 +281,7 @@ def episode_from_dataset(root: Path, episode: int, repo_id: str | None = None) -
     steps = assemble(
         images,
         np.zeros(n, np.int64),
+        "frames",
         action=table["action"],
         reward=np.zeros(n),
         done=table["next.done"],

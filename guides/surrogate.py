@@ -19,6 +19,18 @@ are then a function of the frames the policy learns from, and it drives the test
 least as well as with every road user. On overtaking the full-perception demonstrator is what
 the measured ``make demo`` uses."""
 
+STYLES = {
+    "standard": {},
+    "cautious": {"prediction": "visible", "margin": (4.0, 2.0), "pedestrian_margin": 2.5},
+}
+"""How the surrogate's expert drives: ``standard`` - the scenario expert's defaults;
+``cautious`` (the left turn's expert only) - predicting the others only from what two frames
+show (``LeftTurnExpert``'s ``visible`` prediction) and keeping wider margins (4 x 2 m to cars,
+2.5 m to pedestrians), so that its go/wait decisions follow from the frames, with room for a
+learner's errors."""
+SURROGATE_STYLE = {"overtake": "standard", "left_turn": "cautious"}
+"""The surrogate's style by default (``auto``)."""
+
 
 @dataclass
 class SurrogateConfig:
@@ -28,6 +40,10 @@ class SurrogateConfig:
     """What its expert decides from - full (every road user), camera (only what the ego's camera
     frame shows; ``scenarios.experts.PERCEPTIONS``) or auto (the scenario's
     ``SURROGATE_PERCEPTION`` - camera on the left turn, full on overtaking)."""
+    style: str = "auto"
+    """How its expert drives - standard, cautious (left turn only; predictions from what the
+    frames show, wider margins; ``STYLES``) or auto (``SURROGATE_STYLE`` - cautious on the left
+    turn, standard on overtaking)."""
     ttc_threshold: float = 1.5
     """Danger - take over when the time to collision falls below this [s]."""
     lateral_limit: float = 1.6
@@ -71,7 +87,14 @@ class SurrogateHuman:
             )
         if perception == "auto":
             perception = SURROGATE_PERCEPTION.get(scenario, "full")
-        self.expert = make_expert(scenario, perception=perception)
+        style = self.config.style
+        if style == "auto":
+            style = SURROGATE_STYLE.get(scenario, "standard")
+        if style not in STYLES or (style == "cautious" and scenario != "left_turn"):
+            raise ValueError(
+                f"style must be auto, standard or (on the left turn) cautious, got {style!r}"
+            )
+        self.expert = make_expert(scenario, perception=perception, **STYLES[style])
         self.rng = np.random.default_rng(self.config.seed)
         self.reset(0)
 

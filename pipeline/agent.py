@@ -1,16 +1,17 @@
-"""A trained actor driving a scenario: camera frames -> policy state -> action."""
+"""A trained actor driving a scenario: observation -> policy state -> action."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from scenarios.state import FrameStacker
+from scenarios.state import FrameStacker, object_state
 
 
 class PolicyAgent:
-    """Callable agent for :func:`pipeline.rollout.run_episode`; stacks frames with the same
-    preprocessing the dataset path uses, so the actor sees identical tensors in both.
+    """Callable agent for :func:`pipeline.rollout.run_episode`; builds the actor's policy state
+    (stacked frames, or the object-level rows) with the same preprocessing the dataset path
+    uses, so the actor sees identical tensors in both.
 
     ``noise_std`` adds Gaussian exploration noise (clipped to [-1, 1]); ``rng`` makes it
     reproducible."""
@@ -23,6 +24,7 @@ class PolicyAgent:
         self.device = next(actor.parameters(), torch.empty(0)).device
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.frames = FrameStacker()
+        self.objects = getattr(getattr(actor, "config", None), "observation", None) == "objects"
         self.last_state: np.ndarray | None = None
 
     def reset(self) -> None:
@@ -30,7 +32,10 @@ class PolicyAgent:
 
     @torch.inference_mode()
     def __call__(self, observation: dict) -> np.ndarray:
-        self.last_state = self.frames(observation["image"])
+        if self.objects:
+            self.last_state = object_state(observation["objects"], observation["state"])
+        else:
+            self.last_state = self.frames(observation["image"])
         state = torch.from_numpy(self.last_state)[None].to(self.device)
         action = self.actor(state).cpu().numpy()[0]
         if self.noise_std > 0:

@@ -22,7 +22,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import datasets
 from pipeline.faults import kill_point
-from scenarios.base import STATE_FIELDS
+from scenarios.base import ROAD_USER_FIELDS, ROAD_USER_ROWS, STATE_FIELDS
 
 # lerobot's statistics histogram booleans: a RuntimeWarning per saved episode, for nothing.
 warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
@@ -57,6 +57,11 @@ def features_for(scenario_action: str, image_shape: tuple[int, int, int] = (45, 
             "shape": (len(STATE_FIELDS),),
             "names": list(STATE_FIELDS),
         },
+        "observation.objects": {
+            "dtype": "float32",
+            "shape": (ROAD_USER_ROWS, len(ROAD_USER_FIELDS)),
+            "names": ["road_user", "field"],
+        },
         "action": {"dtype": "float32", "shape": (1,), "names": [scenario_action]},
         "next.reward": scalar,
         "next.done": flag,
@@ -78,6 +83,7 @@ class Frame:
 
     image: np.ndarray
     state: np.ndarray
+    objects: np.ndarray
     action: np.ndarray
     reward: float
     done: bool
@@ -91,6 +97,7 @@ class Frame:
         return {
             "observation.image": self.image,
             "observation.state": np.asarray(self.state, np.float32),
+            "observation.objects": np.asarray(self.objects, np.float32),
             "action": np.asarray(self.action, np.float32).reshape(1),
             "next.reward": np.array([self.reward], np.float32),
             "next.done": np.array([self.done], bool),
@@ -181,6 +188,7 @@ def open_dataset(
 COLUMNS = {
     "image": np.uint8,
     "state": np.float32,
+    "objects": np.float32,
     "action": np.float32,
     "reward": np.float32,
     "done": bool,
@@ -196,7 +204,7 @@ def episode_columns(frames: list[Frame]) -> dict[str, np.ndarray]:
     """One episode as column arrays (the journal's on-disk form)."""
     return {
         name: np.stack([np.asarray(getattr(f, name), dtype).reshape(-1) for f in frames])
-        if name not in ("image", "state")
+        if name not in ("image", "state", "objects")
         else np.stack([np.asarray(getattr(f, name), dtype) for f in frames])
         for name, dtype in COLUMNS.items()
     }
@@ -209,6 +217,7 @@ def frames_from_columns(columns: dict[str, np.ndarray]) -> list[Frame]:
         Frame(
             image=columns["image"][i],
             state=columns["state"][i],
+            objects=columns["objects"][i],
             action=columns["action"][i],
             policy_action=columns["policy_action"][i],
             **{k: columns[k][i].item() for k in scalars},

@@ -38,6 +38,7 @@ from pipeline.dataset import scenario_features, total_episodes
 from pipeline.faults import kill_point
 from pipeline.mcap_log import McapLog
 from pipeline.offline_data import (
+    OBSERVATIONS,
     Transitions,
     demonstrations,
     episode_summaries,
@@ -45,7 +46,7 @@ from pipeline.offline_data import (
     shaped_reward,
     transitions_from_frames,
 )
-from pipeline.protocol import check_training_seed, checkpoint_folder, frame_options
+from pipeline.protocol import check_training_seed, checkpoint_folder, policy_options
 from pipeline.replay import ReplayBuffer
 from pipeline.rollout import run_episode
 from pipeline.session import guide_of, make_training_env, write_card
@@ -54,7 +55,7 @@ from policies.checkpoint import CheckpointError, load_policy, load_training_stat
 from policies.config import PolicyConfig
 from policies.cpu import keep_freed_memory
 from policies.device import resolve_device
-from policies.networks import TwinCritic, make_actor
+from policies.networks import make_actor, make_critic
 from policies.td3 import TD3Config, TD3Learner
 from scenarios import ENV_IDS
 from scenarios.config import RewardConfig
@@ -108,6 +109,9 @@ class FinetuneConfig:
     """overtake or left_turn."""
     method: str = "pta-rlhg"
     """One of METHODS - pta-rlhg, pta-rl, pa-rlhg, hug-rl, rlfd, td3."""
+    observation: str = "frames"
+    """The policy state - frames (the method's pixel actor) or objects (the object-level actor
+    on the road users the frames show, in every method)."""
     init: str | None = None
     """Behaviour-cloned actor (run folder, checkpoint folder or Hub id); pretrained methods only."""
     dataset: str | None = None
@@ -203,15 +207,16 @@ def episode_seed(seed: int, episode: int) -> int:
 
 def build_learner(config: FinetuneConfig, method: Method, device: torch.device) -> TD3Learner:
     td3 = config.td3
+    kind = method.policy if config.observation == "frames" else "objects"
     if method.pretrained:
         if config.init is None:
             raise ValueError(f"method {config.method} fine-tunes a pretrained actor: give --init")
         folder = checkpoint_folder(config.init)
-        actor = load_policy(folder, scenario=config.scenario, kind=method.policy, device=device)
+        actor = load_policy(folder, scenario=config.scenario, kind=kind, device=device)
         lr = FINETUNE_ACTOR_LR if config.actor_lr is None else config.actor_lr
     else:
         policy = PolicyConfig(
-            kind=method.policy, scenario=config.scenario, **frame_options(config.scenario)
+            kind=kind, scenario=config.scenario, **policy_options(kind, config.scenario)
         )
         actor = make_actor(policy).to(device)
         lr = SCRATCH_ACTOR_LR if config.actor_lr is None else config.actor_lr
@@ -225,7 +230,7 @@ def build_learner(config: FinetuneConfig, method: Method, device: torch.device) 
             "actor_warmup": warmup,
         }
     )
-    return TD3Learner(actor, TwinCritic(actor.config).to(device), td3)
+    return TD3Learner(actor, make_critic(actor.config).to(device), td3)
 
 
 def to_batch(sample: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -292,6 +297,10 @@ def checked_config(config: FinetuneConfig) -> tuple[FinetuneConfig, Method]:
         raise ValueError(f"unknown method {config.method!r}; choose one of {list(METHODS)}")
     if config.scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
+    if config.observation not in OBSERVATIONS:
+        raise ValueError(
+            f"unknown observation {config.observation!r}; choose one of {list(OBSERVATIONS)}"
+        )
     if config.updates_per_step < 1:
         raise ValueError(f"--updates_per_step must be at least 1, got {config.updates_per_step}")
     if config.episodes < 1:
@@ -335,7 +344,8 @@ def make_buffer(config: FinetuneConfig, method: Method, learner: TD3Learner) -> 
     actor = learner.actor.config
     return ReplayBuffer(
         config.buffer_size,
-        state_shape=(actor.frames, actor.height, actor.width),
+        state_shape=actor.state_shape,
+        state_dtype=np.uint8 if actor.observation == "frames" else np.float32,
         action_dim=actor.action_dim,
         seed=config.seed,
         prioritized=method.prioritized,
@@ -352,7 +362,7 @@ def preloaded_demonstrations(config: FinetuneConfig, method: Method) -> Transiti
             f"{config.method} preloads demonstrations into the replay buffer: {fix}"
         )
     try:
-        return demonstrations(Path(config.demonstrations))
+        return demonstrations(Path(config.demonstrations), config.observation)
     except FileNotFoundError as error:
         raise FileNotFoundError(f"{config.method} preloads {error}; {fix}") from error
 
@@ -448,7 +458,7 @@ class OnlineLoop:
             agent=self.random_agent if scratch else self.agent,
             log=self.session.log,
         )
-        data = transitions_from_frames(frames, episode)
+        data = transitions_from_frames(frames, episode, config.observation)
         t1 = time.perf_counter()
         self.session.writer.write(
             frames, _dataset_summary(summary, guide, self.session.run_id, config)
@@ -595,7 +605,7 @@ def _resume(config, learner, buffer, penalty, run_id, rng) -> Progress:
         s for s in episode_summaries(dataset) if s.get("run") == run_id
     ]  # what this run appended
     steps = int(state["steps"]) if state is not None else 0
-    data = load_transitions(dataset) if ours else None
+    data = load_transitions(dataset, observation=config.observation) if ours else None
     if ours:
         mask = np.isin(data.episode_index, sorted(s["index"] for s in ours))
         add_to_buffer(buffer, data.select(mask), penalty)

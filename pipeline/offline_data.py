@@ -1,10 +1,12 @@
 """A recorded LeRobot dataset as in-memory transitions for behaviour cloning and replay.
 
 The dataset is read with lerobot's stock ``LeRobotDataset`` and every frame is turned into the
-policy state by the one preprocessing function, ``scenarios.state.policy_state``: the previous
-frame of the same episode and this one, the first frame of an episode repeated (as lerobot's
-``delta_timestamps`` padding does). Decoding the whole dataset once and sampling batches from
-memory is much faster than lerobot's per-item ``delta_timestamps`` path (``make bench``).
+policy state by the one preprocessing function of its observation: for ``frames``,
+``scenarios.state.policy_state`` - the previous frame of the same episode and this one, the
+first frame of an episode repeated (as lerobot's ``delta_timestamps`` padding does); for
+``objects``, ``scenarios.state.object_state`` - the ego's row and the recorded road users.
+Decoding the whole dataset once and sampling batches from memory is much faster than lerobot's
+per-item ``delta_timestamps`` path (``make bench``).
 """
 
 from __future__ import annotations
@@ -19,7 +21,10 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.dataset import Frame, episode_columns
 from pipeline.writer import SUMMARIES
-from scenarios.state import policy_state
+from scenarios.state import object_state, policy_state
+
+OBSERVATIONS = ("frames", "objects")
+"""What a policy state is made of: two stacked camera frames, or the object-level rows."""
 
 
 @dataclass
@@ -27,9 +32,9 @@ class Transitions:
     """Column arrays, one row per recorded step."""
 
     state: np.ndarray
-    """(N, 2, H, W) uint8 policy state s_t."""
+    """(N, 2, H, W) uint8 (frames) or (N, 1 + rows, 5) float32 (objects) policy state s_t."""
     next_state: np.ndarray
-    """(N, 2, H, W) uint8 s_{t+1}; for an episode's last step, s_t itself (see ``bootstrap``)."""
+    """s_{t+1} alike; for an episode's last step, s_t itself (see ``bootstrap``)."""
     action: np.ndarray
     """(N, A) float32 executed action a_t (the guide's where it intervened)."""
     reward: np.ndarray
@@ -64,26 +69,40 @@ def shaped_reward(transitions: Transitions, penalty: float) -> np.ndarray:
     return transitions.reward - np.float32(penalty) * transitions.intervention_onsets()
 
 
-def load_transitions(root: Path, repo_id: str | None = None) -> Transitions:
-    """Every step of a LeRobot dataset recorded by this project, as :class:`Transitions`."""
+def load_transitions(
+    root: Path, repo_id: str | None = None, observation: str = "frames"
+) -> Transitions:
+    """Every step of a LeRobot dataset recorded by this project, as :class:`Transitions` whose
+    states are of ``observation`` (frames or objects)."""
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be one of {list(OBSERVATIONS)}, got {observation!r}")
     root = Path(root)
     if not (root / "meta" / "info.json").exists():
         raise FileNotFoundError(f"{root} is not a LeRobot dataset (no meta/info.json)")
     dataset = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
     if "complementary_info.is_intervention" not in dataset.meta.features:
         raise ValueError(f"{root} was not recorded by pta-rlhg: no intervention flags")
+    if observation == "objects" and "observation.objects" not in dataset.meta.features:
+        raise ValueError(
+            f"{root} has no observation.objects (recorded by an earlier pta-rlhg): record the "
+            "demonstrations again for an object-level policy"
+        )
     table = dataset.hf_dataset.with_format("numpy")
-    images = decode_images(dataset.hf_dataset.data.column("observation.image"))
     episode = np.asarray(table["episode_index"]).reshape(-1).astype(np.int64)
     order = np.lexsort((np.asarray(table["frame_index"]).reshape(-1), episode))
-    images, episode = images[order], episode[order]
+    episode = episode[order]
 
     def column(name: str) -> np.ndarray:
         return np.asarray(table[name])[order]
 
+    if observation == "frames":
+        views = decode_images(dataset.hf_dataset.data.column("observation.image"))[order]
+    else:
+        views = object_state(column("observation.objects"), column("observation.state"))
     return assemble(
-        images,
+        views,
         episode,
+        observation,
         action=column("action"),
         reward=column("next.reward"),
         done=column("next.done"),
@@ -92,22 +111,35 @@ def load_transitions(root: Path, repo_id: str | None = None) -> Transitions:
     )
 
 
-def transitions_from_frames(frames: list[Frame], episode: int) -> Transitions:
+def transitions_from_frames(
+    frames: list[Frame], episode: int, observation: str = "frames"
+) -> Transitions:
     """One episode just driven, as :class:`Transitions` (the same path as a loaded dataset)."""
     columns = episode_columns(frames)
+    if observation == "frames":
+        views = columns["image"]
+    else:
+        views = object_state(columns["objects"], columns["state"])
     return assemble(
-        columns["image"],
+        views,
         np.full(len(frames), episode, np.int64),
+        observation,
         **{k: columns[k] for k in ("action", "reward", "done", "is_intervention", "policy_action")},
     )
 
 
-def assemble(images, episode, action, reward, done, is_intervention, policy_action) -> Transitions:
-    """Transitions from per-step columns ordered by episode, then step."""
+def assemble(
+    views, episode, observation, action, reward, done, is_intervention, policy_action
+) -> Transitions:
+    """Transitions from per-step columns ordered by episode, then step. ``views``: the RGB
+    frames (frames; stacked here with their predecessors) or the object states (objects)."""
     first = np.concatenate([[True], episode[1:] != episode[:-1]])
     last = np.concatenate([episode[1:] != episode[:-1], [True]])
     index = np.arange(len(episode))
-    state = policy_state(images[np.where(first, index, index - 1)], images)
+    if observation == "frames":
+        state = policy_state(views[np.where(first, index, index - 1)], views)
+    else:
+        state = np.asarray(views, np.float32)
     done = np.asarray(done).reshape(-1).astype(bool)
     n = len(index)
     return Transitions(
@@ -159,8 +191,8 @@ def episode_summaries(root: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def demonstrations(root: Path) -> Transitions:
+def demonstrations(root: Path, observation: str = "frames") -> Transitions:
     """The recorded demonstrations of a dataset: its episodes no fine-tuning run appended."""
-    data = load_transitions(root)
+    data = load_transitions(root, observation=observation)
     online = [r["index"] for r in episode_summaries(root) if "run" in r]
     return data.select(~np.isin(data.episode_index, online))

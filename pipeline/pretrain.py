@@ -1,4 +1,5 @@
-"""Stage 1: behaviour cloning of a PTA (TEBC) or CNN (BC) actor from a LeRobot dataset (Eq. 5).
+"""Stage 1: behaviour cloning of a PTA (TEBC), CNN (BC) or object-level actor from a LeRobot
+dataset (Eq. 5).
 
     python -m pipeline.pretrain --dataset=datasets/overtake-demos --policy=pta \
         --out=outputs/overtake/pta-bc
@@ -25,13 +26,13 @@ from tqdm import tqdm
 from pipeline.cli import one_line_errors
 from pipeline.offline_data import Transitions, demonstrations, split_episodes
 from pipeline.policy_eval import evaluate_policy, metrics
-from pipeline.protocol import evaluation_seeds, frame_options, scenario_of_task
+from pipeline.protocol import evaluation_seeds, frame_options, policy_options, scenario_of_task
 from policies.augment import random_shift
 from policies.checkpoint import save_pretrained
 from policies.config import KINDS, PolicyConfig
 from policies.cpu import keep_freed_memory
 from policies.device import resolve_device
-from policies.networks import make_actor, to_pixels
+from policies.networks import make_actor
 
 CHECKPOINT = "pretrained_model"
 """Subfolder of a run that holds its checkpoint (LeRobot's name)."""
@@ -42,7 +43,8 @@ class PretrainConfig:
     dataset: str = "datasets/overtake-demos"
     """LeRobot dataset recorded by ``make record`` (its scenario is read from its task)."""
     policy: str = "pta"
-    """pta (TEBC - the Transformer-enabled actor) or cnn (the BC baseline)."""
+    """pta (TEBC - the Transformer-enabled actor), cnn (the BC baseline) or objects (the
+    Transformer over the road users the frames show; needs a dataset with observation.objects)."""
     out: str = "outputs/overtake/pta-bc"
     """Run folder - checkpoint, loss curves, evaluation."""
     steps: int = 4000
@@ -98,14 +100,15 @@ def pretrain(config: PretrainConfig) -> dict:
     torch.set_num_threads(config.threads)
     keep_freed_memory()  # process-wide: glibc keeps freed batch memory for reuse
     root = Path(config.dataset)
-    transitions, scenario = load_demonstrations(root)
+    observation = PolicyConfig(kind=config.policy).observation
+    transitions, scenario = load_demonstrations(root, observation)
     train, val = split_episodes(transitions, config.validation_fraction, config.seed)
     actor = make_actor(
         PolicyConfig(
             kind=config.policy,
             scenario=scenario,
             action_dim=train.action.shape[1],
-            **frame_options(scenario),
+            **policy_options(config.policy, scenario),
         )
     ).to(device)
     out = Path(config.out)
@@ -149,18 +152,21 @@ def pretrain(config: PretrainConfig) -> dict:
     return result
 
 
-def load_demonstrations(root: Path) -> tuple[Transitions, str]:
-    """The dataset's demonstrations (not the episodes fine-tuning runs appended) and their
-    scenario, read from the dataset's one task."""
+def load_demonstrations(root: Path, observation: str = "frames") -> tuple[Transitions, str]:
+    """The dataset's demonstrations (not the episodes fine-tuning runs appended) as policy
+    states of ``observation`` (frames or objects), and their scenario, read from the dataset's
+    one task."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    transitions = demonstrations(root)
+    transitions = demonstrations(root, observation)
     if len(transitions) == 0:
         raise ValueError(f"{root} holds no demonstrations, only fine-tuning episodes")
     tasks = list(LeRobotDatasetMetadata(f"local/{root.name}", root=root).tasks.index)
     if len(tasks) != 1:
         raise ValueError(f"{root} holds {len(tasks)} tasks; behaviour cloning needs one scenario")
     scenario = scenario_of_task(tasks[0])
+    if observation == "objects":
+        return transitions, scenario
     options = frame_options(scenario)
     recorded = transitions.state.shape[2:]
     if recorded != (options["height"], options["width"]):
@@ -181,8 +187,8 @@ def explained_variance(mse: float, data: Transitions) -> float | None:
 
 
 def _fit(actor, train: Transitions, val: Transitions, config: PretrainConfig, out, desc) -> dict:
-    """Eq. 5 by Adam on random-shifted batches, validated every ``log_every`` steps; keeps the
-    best validation weights if asked. Writes ``train_log.csv`` and TensorBoard curves."""
+    """Eq. 5 by Adam on batches (frames randomly shifted), validated every ``log_every`` steps;
+    keeps the best validation weights if asked. Writes ``train_log.csv`` and TensorBoard curves."""
     device = next(actor.parameters()).device
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     rng = np.random.default_rng(config.seed)
@@ -193,8 +199,10 @@ def _fit(actor, train: Transitions, val: Transitions, config: PretrainConfig, ou
     bar = tqdm(range(1, config.steps + 1), desc=desc)
     for step in bar:
         rows = rng.integers(0, len(train), size=config.batch_size)
-        pixels = random_shift(to_pixels(torch.from_numpy(train.state[rows])), config.shift, shifts)
-        prediction = actor.forward_pixels(pixels.to(device))
+        inputs = actor.prepare(torch.from_numpy(train.state[rows]))
+        if actor.config.observation == "frames":
+            inputs = random_shift(inputs, config.shift, shifts)
+        prediction = actor.forward_prepared(inputs.to(device))
         loss = torch.mean((prediction - torch.from_numpy(train.action[rows]).to(device)) ** 2)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

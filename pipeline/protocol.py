@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from policies.config import OBJECT_ACTOR
 from scenarios.config import BLIND_SPOT_MODES
 from scenarios.left_turn import LeftTurnEnv
 from scenarios.overtake import OvertakeEnv
@@ -47,6 +48,12 @@ def frame_options(scenario: str) -> dict:
         "kernel_sizes": (5 * k, 3),
         "strides": (5 * k, 2),
     }
+
+
+def policy_options(kind: str, scenario: str) -> dict:
+    """The ``PolicyConfig`` fields for a new actor of ``kind`` on ``scenario``: the frame's
+    (:func:`frame_options`), and the object-level actor's own sizes for ``objects``."""
+    return {**frame_options(scenario), **(OBJECT_ACTOR if kind == "objects" else {})}
 
 
 def evaluation_seeds(seed: int, episodes: int) -> list[int]:

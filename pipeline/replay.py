@@ -11,8 +11,9 @@ is stratified over the sum tree: P(i) = p_i / sum_j p_j, and the importance-samp
 1 by ``beta_increment`` after every :meth:`ReplayBuffer.sample` call.
 
 Sampling is always with replacement, so a batch larger than the buffer's contents is allowed.
-States and next states are both stored as uint8 (at the paper's capacity of 38,400 with (2, 45,
-80) frames that is about 553 MB, allocated lazily by the OS as the buffer fills).
+States and next states are both stored in the policy state's dtype: uint8 frames (at the paper's
+capacity of 38,400 with (2, 45, 80) frames that is about 553 MB, allocated lazily by the OS as
+the buffer fills) or float32 object-level rows (17 x 5: 13 MB).
 """
 
 from __future__ import annotations
@@ -93,6 +94,7 @@ class ReplayBuffer:
         self,
         capacity: int = 38_400,
         state_shape: tuple[int, ...] = (2, 45, 80),
+        state_dtype: type = np.uint8,
         action_dim: int = 1,
         seed: int | None = None,
         *,
@@ -111,6 +113,7 @@ class ReplayBuffer:
             raise ValueError(f"beta must be in [0, 1], got {beta}")
         self.capacity = int(capacity)
         self.state_shape = tuple(int(d) for d in state_shape)
+        self.state_dtype = np.dtype(state_dtype)
         self.action_dim = int(action_dim)
         self.prioritized = prioritized
         self.alpha, self.beta, self.beta_increment = alpha, beta, beta_increment
@@ -119,10 +122,10 @@ class ReplayBuffer:
 
         n, a = self.capacity, (self.action_dim,)
         self._data = {
-            "state": np.zeros((n, *self.state_shape), dtype=np.uint8),
+            "state": np.zeros((n, *self.state_shape), dtype=self.state_dtype),
             "action": np.zeros((n, *a), dtype=np.float32),
             "reward": np.zeros(n, dtype=np.float32),
-            "next_state": np.zeros((n, *self.state_shape), dtype=np.uint8),
+            "next_state": np.zeros((n, *self.state_shape), dtype=self.state_dtype),
             "done": np.zeros(n, dtype=bool),
             "is_intervention": np.zeros(n, dtype=bool),
             "policy_action": np.zeros((n, *a), dtype=np.float32),
@@ -200,8 +203,8 @@ class ReplayBuffer:
     def _check(self, key: str, value, batched: bool) -> np.ndarray:
         arr = np.asarray(value)
         want = self._item_shapes[key]
-        if key in ("state", "next_state") and arr.dtype != np.uint8:
-            raise ValueError(f"{key} must be uint8, got {arr.dtype}")
+        if key in ("state", "next_state") and arr.dtype != self.state_dtype:
+            raise ValueError(f"{key} must be {self.state_dtype}, got {arr.dtype}")
         if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
             raise ValueError(f"{key} must be numeric, got {arr.dtype}")
         if arr.shape[int(batched) :] != want or (batched and arr.ndim == 0):

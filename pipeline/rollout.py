@@ -181,6 +181,7 @@ def _frame(obs, executed, proposed, reward, terminated, decision, info) -> Frame
     return Frame(
         image=obs["image"],
         state=obs["state"],
+        objects=obs["objects"],
         action=np.asarray(executed, np.float32),
         reward=float(reward),
         done=bool(terminated),

@@ -13,8 +13,16 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
-KINDS = ("pta", "cnn")
-"""pta: conv encoder -> Transformer -> MLP decoder (the paper's actor); cnn: no Transformer."""
+KINDS = ("pta", "cnn", "objects")
+"""pta: conv encoder -> Transformer -> MLP decoder (the paper's actor); cnn: no Transformer;
+objects: the Transformer over one token per road user the frames show (an object-level state)."""
+
+OBJECT_COLUMNS = 5
+"""Columns of each row of the object-level state (the ego's row, then one per road user)."""
+
+OBJECT_ACTOR = {"d_model": 64, "layers": 2, "ff_dim": 128, "hidden": (128,)}
+"""The ``objects`` kind's defaults where they differ from the pixel actors': with at most 17
+tokens, a wider and deeper Transformer costs less than the pixel actor's 28 tokens."""
 
 
 def conv_output_size(size: int, kernel: int, stride: int) -> int:
@@ -25,7 +33,8 @@ def conv_output_size(size: int, kernel: int, stride: int) -> int:
 @dataclass
 class PolicyConfig:
     kind: str = "pta"
-    """pta (Transformer-enabled actor) or cnn (the same encoder and decoder, no Transformer)."""
+    """pta (Transformer-enabled actor), cnn (the same encoder and decoder, no Transformer) or
+    objects (a Transformer over road-user tokens: the object-level state)."""
     scenario: str = "overtake"
     """Scenario the policy drives - overtake (action = steering) or left_turn (action = pedal).
     A label checked against the simulator by the pipeline, not here: policies know no simulator."""
@@ -57,6 +66,8 @@ class PolicyConfig:
     """Output channels of each critic's two convolutions (same kernels and strides as the actor)."""
     critic_hidden: tuple[int, ...] = (64,)
     """Hidden layer widths of each critic's MLP on [conv features, action]."""
+    road_users: int = 16
+    """Road-user rows of the object-level state (objects kind only; the ego's row comes first)."""
 
     def __post_init__(self) -> None:
         # Lists come back from JSON; tuples keep the config hashable and comparable.
@@ -67,7 +78,7 @@ class PolicyConfig:
         if not self.scenario or not isinstance(self.scenario, str):
             raise ValueError(f"scenario must name a scenario, got {self.scenario!r}")
         positive = ["action_dim", "frames", "height", "width", "conv_channels", "d_model"]
-        positive += ["heads", "layers", "ff_dim"]
+        positive += ["heads", "layers", "ff_dim", "road_users"]
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -85,6 +96,18 @@ class PolicyConfig:
                 f"kernels {self.kernel_sizes} with strides {self.strides} leave no output for a "
                 f"{self.height}x{self.width} frame"
             )
+
+    @property
+    def observation(self) -> str:
+        """What the policy state is made of: frames (pixels) or objects (road-user rows)."""
+        return "objects" if self.kind == "objects" else "frames"
+
+    @property
+    def state_shape(self) -> tuple[int, ...]:
+        """One policy state's shape: (frames, H, W) uint8 or (1 + road_users, 5) float32."""
+        if self.observation == "objects":
+            return (1 + self.road_users, OBJECT_COLUMNS)
+        return (self.frames, self.height, self.width)
 
     @property
     def feature_map(self) -> tuple[int, int]:

@@ -1,8 +1,12 @@
 """Actor and critic networks (paper Section III-B, Fig. 1 (A)).
 
-Every network takes the policy state as a ``(B, frames, H, W)`` tensor of pixel values in
-[0, 255], uint8 or float (it is divided by 255 inside either way), and a ``(B, action_dim)``
-action where one is needed. Actions leave the actors through tanh, in [-1, 1].
+The pixel networks take the policy state as a ``(B, frames, H, W)`` tensor of pixel values in
+[0, 255], uint8 or float (it is divided by 255 inside either way); the object-level ones a
+``(B, 1 + road_users, 5)`` float tensor (the ego's row, then one row per road user the frames
+show, empty rows marked by a negative last column). Each network's ``prepare`` turns a state
+into its input and ``forward_prepared`` runs on that, so a learner converts a batch once for
+every network that reads it. A ``(B, action_dim)`` action is taken where one is needed. Actions
+leave the actors through tanh, in [-1, 1].
 
 Speed notes (2-core CPU; CPU time of one TD3 update at batch 128 on one thread, median of 5
 runs): the state is fed to the convolutions in channels-last layout, whose oneDNN kernels make
@@ -19,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from policies.config import PolicyConfig
+from policies.config import OBJECT_COLUMNS, PolicyConfig
 
 
 def to_pixels(state: torch.Tensor) -> torch.Tensor:
@@ -89,12 +93,14 @@ class TransformerBlock(nn.Module):
         self.out = nn.Linear(d_model, d_model)
         self.mlp = mlp([d_model, ff_dim, d_model])
 
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        """``(B, M, D)`` -> ``(B, M, D)``."""
+    def forward(self, tokens: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, M, D)`` -> ``(B, M, D)``; ``present`` (B, M) bool: the tokens that may be
+        attended to (all when None)."""
         batch, count, width = tokens.shape
         qkv = self.qkv(self.norm(tokens)).view(batch, count, 3, self.heads, width // self.heads)
         query, key, value = qkv.permute(2, 0, 3, 1, 4)  # each (B, heads, M, d_k)
-        attended = F.scaled_dot_product_attention(query, key, value)
+        mask = None if present is None else present[:, None, None, :]
+        attended = F.scaled_dot_product_attention(query, key, value, attn_mask=mask)
         attended = attended.transpose(1, 2).reshape(batch, count, width)
         return self.mlp(self.out(attended)) + tokens
 
@@ -121,12 +127,16 @@ class Actor(nn.Module):
         """``(B, D, rows, columns)`` conv features -> ``(B, M, D)`` tokens after any mixing."""
         raise NotImplementedError
 
+    @staticmethod
+    def prepare(state: torch.Tensor) -> torch.Tensor:
+        return to_pixels(state)
+
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         """``(B, frames, H, W)`` state in [0, 255] -> ``(B, action_dim)`` actions in [-1, 1]."""
-        return self.forward_pixels(to_pixels(state))
+        return self.forward_prepared(self.prepare(state))
 
-    def forward_pixels(self, pixels: torch.Tensor) -> torch.Tensor:
-        """:meth:`forward` on a state already converted by :func:`to_pixels`."""
+    def forward_prepared(self, pixels: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` on a state already converted by :meth:`prepare`."""
         tokens = self.tokens(self.encoder(pixels))
         return torch.tanh(self.decoder(tokens.flatten(1)))
 
@@ -158,12 +168,69 @@ class CNNActor(Actor):
         return features.flatten(2).transpose(1, 2)
 
 
-ACTORS: dict[str, type[Actor]] = {"pta": PTAActor, "cnn": CNNActor}
+def prepare_objects(state: torch.Tensor) -> torch.Tensor:
+    return state.to(torch.float32)
 
 
-def make_actor(config: PolicyConfig) -> Actor:
+class RoadUserEncoder(nn.Module):
+    """Object-level state -> one feature vector: the ego's row and each road user's row (with
+    the ego's row beside it, so that relative quantities are one linear layer away) embedded as
+    tokens, ``layers`` Transformer blocks attending only to present tokens, then a max-pool over
+    them. The ego's token is always present, so a scene with no road user in view still has one.
+    """
+
+    def __init__(self, d_model: int, heads: int, ff_dim: int, layers: int) -> None:
+        super().__init__()
+        self.ego = nn.Linear(OBJECT_COLUMNS, d_model)
+        self.user = nn.Linear(2 * OBJECT_COLUMNS, d_model)
+        self.blocks = nn.ModuleList(TransformerBlock(d_model, heads, ff_dim) for _ in range(layers))
+
+    def forward(self, rows: torch.Tensor) -> torch.Tensor:
+        """``(B, 1 + N, 5)`` -> ``(B, d_model)``."""
+        ego, users = rows[:, :1], rows[:, 1:]
+        beside = torch.cat([users, ego.expand_as(users)], dim=-1)
+        tokens = torch.cat([self.ego(ego), self.user(beside)], dim=1)
+        present = rows[..., -1] >= 0
+        for block in self.blocks:
+            tokens = block(tokens, present)
+        return tokens.masked_fill(~present[..., None], float("-inf")).amax(dim=1)
+
+
+class ObjectActor(nn.Module):
+    """The Transformer-enabled actor on the object-level state (after PlanT, Renz et al. 2022):
+    :class:`RoadUserEncoder`, then the MLP decoder on [pooled tokens, the ego's row] and tanh."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = RoadUserEncoder(config.d_model, config.heads, config.ff_dim, config.layers)
+        self.decoder = mlp([config.d_model + OBJECT_COLUMNS, *config.hidden, config.action_dim])
+        last = self.decoder[-1]
+        nn.init.uniform_(last.weight, -3e-3, 3e-3)
+        nn.init.zeros_(last.bias)
+
+    prepare = staticmethod(prepare_objects)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        """``(B, 1 + N, 5)`` object-level state -> ``(B, action_dim)`` actions in [-1, 1]."""
+        return self.forward_prepared(self.prepare(state))
+
+    def forward_prepared(self, rows: torch.Tensor) -> torch.Tensor:
+        features = torch.cat([self.encoder(rows), rows[:, 0]], dim=-1)
+        return torch.tanh(self.decoder(features))
+
+
+ACTORS: dict[str, type[nn.Module]] = {"pta": PTAActor, "cnn": CNNActor, "objects": ObjectActor}
+
+
+def make_actor(config: PolicyConfig) -> nn.Module:
     """The actor of ``config.kind`` with freshly initialised weights."""
     return ACTORS[config.kind](config)
+
+
+def make_critic(config: PolicyConfig) -> nn.Module:
+    """The twin critics that fit the actor of ``config.kind``, freshly initialised."""
+    return ObjectTwinCritic(config) if config.observation == "objects" else TwinCritic(config)
 
 
 class BatchedLinear(nn.Module):
@@ -182,36 +249,20 @@ class BatchedLinear(nn.Module):
         return torch.baddbmm(self.bias, inputs, self.weight)
 
 
-class TwinCritic(nn.Module):
-    """TD3's two critics Q1(s, a) and Q2(s, a), each a conv encoder and an MLP on
-    [features, action]. The two share no weights; they are stored as member 0 and 1 of grouped
-    layers so that both are computed in the same kernel calls."""
+class CriticHeads(nn.Module):
+    """The twin critics' MLPs on [features, action]: two independent networks stored as member
+    0 and 1 of batched layers, so that both are computed in the same kernel calls."""
 
     members = 2
 
-    def __init__(self, config: PolicyConfig) -> None:
+    def __init__(self, features: int, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
-        self.encoder = ConvEncoder(
-            config.frames,
-            config.critic_channels,
-            config.kernel_sizes,
-            config.strides,
-            groups=self.members,
-        )
-        rows, columns = config.feature_map
-        sizes = [config.critic_channels[1] * rows * columns + config.action_dim]
-        sizes += [*config.critic_hidden, 1]
+        sizes = [features + config.action_dim, *config.critic_hidden, 1]
         self.layers = nn.ModuleList(
             BatchedLinear(self.members, fan_in, fan_out)
             for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True)
         )
-
-    def features(self, pixels: torch.Tensor) -> torch.Tensor:
-        """:func:`to_pixels` output -> ``(2, B, F)`` conv features of each critic."""
-        encoded = self.encoder(pixels)  # (B, 2 * C, rows, columns)
-        batch = encoded.shape[0]
-        return encoded.reshape(batch, self.members, -1).transpose(0, 1)
 
     def head(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``(2, B, F)`` features and ``(B, A)`` action -> ``(2, B)`` Q values."""
@@ -226,6 +277,50 @@ class TwinCritic(nn.Module):
     def forward(
         self, state: torch.Tensor, action: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Q1(s, a) and Q2(s, a), each ``(B,)``, for a ``(B, frames, H, W)`` state in [0, 255]."""
-        q1, q2 = self.head(self.features(to_pixels(state)), action)
+        """Q1(s, a) and Q2(s, a), each ``(B,)``, for a batch of policy states."""
+        q1, q2 = self.head(self.features(self.prepare(state)), action)
         return q1, q2
+
+
+class TwinCritic(CriticHeads):
+    """TD3's two critics Q1(s, a) and Q2(s, a) on pixels, each a conv encoder and an MLP on
+    [features, action]. The two share no weights; the encoders are grouped convolutions."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        rows, columns = config.feature_map
+        super().__init__(config.critic_channels[1] * rows * columns, config)
+        self.encoder = ConvEncoder(
+            config.frames,
+            config.critic_channels,
+            config.kernel_sizes,
+            config.strides,
+            groups=self.members,
+        )
+
+    @staticmethod
+    def prepare(state: torch.Tensor) -> torch.Tensor:
+        return to_pixels(state)
+
+    def features(self, pixels: torch.Tensor) -> torch.Tensor:
+        """:func:`to_pixels` output -> ``(2, B, F)`` conv features of each critic."""
+        encoded = self.encoder(pixels)  # (B, 2 * C, rows, columns)
+        batch = encoded.shape[0]
+        return encoded.reshape(batch, self.members, -1).transpose(0, 1)
+
+
+class ObjectTwinCritic(CriticHeads):
+    """TD3's two critics on the object-level state: each its own :class:`RoadUserEncoder`
+    (one Transformer block), its pooled tokens and the ego's row into its MLP head."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__(config.d_model + OBJECT_COLUMNS, config)
+        self.encoders = nn.ModuleList(
+            RoadUserEncoder(config.d_model, config.heads, config.ff_dim, 1)
+            for _ in range(self.members)
+        )
+
+    prepare = staticmethod(prepare_objects)
+
+    def features(self, rows: torch.Tensor) -> torch.Tensor:
+        """Prepared object-level states -> ``(2, B, F)`` features of each critic."""
+        return torch.stack([torch.cat([e(rows), rows[:, 0]], dim=-1) for e in self.encoders])

@@ -22,8 +22,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-
-from policies.networks import Actor, TwinCritic, to_pixels
+from torch import nn
 
 
 @dataclass
@@ -96,7 +95,9 @@ class TD3Learner:
     critics, as a ``(B,)`` float32 numpy array, before the step) for prioritized replay.
     """
 
-    def __init__(self, actor: Actor, critic: TwinCritic, config: TD3Config | None = None) -> None:
+    def __init__(
+        self, actor: nn.Module, critic: nn.Module, config: TD3Config | None = None
+    ) -> None:
         self.config = config or TD3Config()
         self.actor, self.critic = actor, critic
         self.actor_target, self.critic_target = frozen_copy(actor), frozen_copy(critic)
@@ -116,7 +117,7 @@ class TD3Learner:
         """One critic step, and every ``policy_delay``-th call an actor step and target update.
 
         ``batch`` (tensors or numpy arrays; other keys are ignored): ``state``/``next_state``
-        (B, frames, H, W) pixel values in [0, 255], ``action`` (B, A) as executed, ``reward``
+        (B, *state_shape) policy states, ``action`` (B, A) as executed, ``reward``
         (B,) already shaped, ``done`` (B,) terminal (not time-limit) flags, ``is_intervention``
         (B,), optional ``weight`` (B,) importance-sampling weights.
 
@@ -130,14 +131,15 @@ class TD3Learner:
         }
         size = batch["state"].shape[0]
         # Each state is converted once and shared by the networks that read it.
-        pixels, next_pixels = to_pixels(batch["state"]), to_pixels(batch["next_state"])
+        inputs = self.actor.prepare(batch["state"])
+        next_inputs = self.actor.prepare(batch["next_state"])
         action = batch["action"].float().reshape(size, -1)
         reward, done = per_sample(batch, "reward", size), per_sample(batch, "done", size)
         is_intervention = per_sample(batch, "is_intervention", size)
         weight = per_sample(batch, "weight", size) if "weight" in batch else torch.ones_like(reward)
 
-        target = self.critic_target_value(next_pixels, reward, done)
-        q1, q2 = self.critic.head(self.critic.features(pixels), action)
+        target = self.critic_target_value(next_inputs, reward, done)
+        q1, q2 = self.critic.head(self.critic.features(inputs), action)
         critic_loss = (weight * ((target - q1) ** 2 + (target - q2) ** 2)).mean()
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -155,7 +157,7 @@ class TD3Learner:
         }
         if self.updates % self.config.policy_delay == 0:
             if self.updates > self.config.actor_warmup:
-                actor_loss = self.actor_loss_on_pixels(pixels, action, is_intervention)
+                actor_loss = self.actor_loss_prepared(inputs, action, is_intervention)
                 self.actor_optimizer.zero_grad(set_to_none=True)
                 actor_loss.backward(inputs=list(self.actor.parameters()))
                 self.actor_optimizer.step()
@@ -166,34 +168,35 @@ class TD3Learner:
 
     @torch.no_grad()
     def critic_target_value(
-        self, next_pixels: torch.Tensor, reward: torch.Tensor, done: torch.Tensor
+        self, next_inputs: torch.Tensor, reward: torch.Tensor, done: torch.Tensor
     ) -> torch.Tensor:
-        """``y`` of Eq. 8 with the clipped target policy noise of Eq. 9, ``(B,)``."""
-        next_action = self.actor_target.forward_pixels(next_pixels)
+        """``y`` of Eq. 8 with the clipped target policy noise of Eq. 9, ``(B,)``, from prepared
+        next states."""
+        next_action = self.actor_target.forward_prepared(next_inputs)
         clip = self.config.noise_clip
         noise = torch.randn(next_action.shape, generator=self.generator, device=self.device)
         noise = (noise * self.config.policy_noise).clamp(-clip, clip)
         next_action = (next_action + noise).clamp(-1.0, 1.0)
-        q1, q2 = self.critic_target.head(self.critic_target.features(next_pixels), next_action)
+        q1, q2 = self.critic_target.head(self.critic_target.features(next_inputs), next_action)
         return reward + self.config.gamma * (1.0 - done) * torch.minimum(q1, q2)
 
     def actor_loss(
         self, state: torch.Tensor, action: torch.Tensor, is_intervention: torch.Tensor
     ) -> torch.Tensor:
-        """Eq. 15: ``mean(-Q1(s, pi(s))) + w_I sum(I ||a - pi(s)||^2)`` for a state in [0, 255]."""
-        return self.actor_loss_on_pixels(to_pixels(state), action, is_intervention)
+        """Eq. 15: ``mean(-Q1(s, pi(s))) + w_I sum(I ||a - pi(s)||^2)`` for a batch of states."""
+        return self.actor_loss_prepared(self.actor.prepare(state), action, is_intervention)
 
-    def actor_loss_on_pixels(
-        self, pixels: torch.Tensor, action: torch.Tensor, is_intervention: torch.Tensor
+    def actor_loss_prepared(
+        self, inputs: torch.Tensor, action: torch.Tensor, is_intervention: torch.Tensor
     ) -> torch.Tensor:
-        """:meth:`actor_loss` on a state already converted by :func:`to_pixels`.
+        """:meth:`actor_loss` on states already converted by the actor's ``prepare``.
 
-        The critic's conv features do not depend on the actor, so they are computed without
+        The critic's encoder features do not depend on the actor, so they are computed without
         autograd; the gradient reaches the actor through the critic's MLP head alone.
         """
-        policy_action = self.actor.forward_pixels(pixels)
+        policy_action = self.actor.forward_prepared(inputs)
         with torch.no_grad():
-            features = self.critic.features(pixels)
+            features = self.critic.features(inputs)
         q1 = self.critic.head(features, policy_action)[0]
         loss = -q1.mean()
         if self.config.human_guidance:
@@ -216,13 +219,12 @@ class TD3Learner:
     ) -> np.ndarray:
         """``pi(s)`` plus optional Gaussian exploration noise, clipped to [-1, 1].
 
-        ``state`` is one ``(frames, H, W)`` uint8 state (returns ``(A,)``) or a batch of them
-        (returns ``(B, A)``).
+        ``state`` is one policy state (returns ``(A,)``) or a batch of them (returns ``(B, A)``).
         """
-        single = state.ndim == 3
+        single = state.ndim == len(self.actor.config.state_shape)
         with torch.inference_mode():
-            pixels = torch.as_tensor(state, device=self.device)
-            action = self.actor(pixels[None] if single else pixels).cpu().numpy()
+            tensor = torch.as_tensor(state, device=self.device)
+            action = self.actor(tensor[None] if single else tensor).cpu().numpy()
         if noise_std > 0.0:
             rng = rng if rng is not None else np.random.default_rng()
             action = action + rng.normal(0.0, noise_std, size=action.shape)

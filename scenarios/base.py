@@ -18,6 +18,7 @@ from highway_env.envs.common.observation import ObservationType
 
 from scenarios.config import BLIND_SPOT_MODES, REWARD_TERMS, CameraConfig, RewardConfig
 from scenarios.geometry import NO_CONFLICT_TTC, time_to_collision
+from scenarios.vehicles import Pedestrian
 
 STATE_FIELDS = (
     "speed",
@@ -77,8 +78,22 @@ class EgoCommand(ActionType):
         self.controlled_vehicle.command(float(action[0]))
 
 
+ROAD_USER_ROWS = 16
+"""Rows of ``observation["objects"]``: the nearest road users the frame shows (more are dropped)."""
+ROAD_USER_FIELDS = ("dx", "dy", "vx", "vy", "kind")
+"""Columns of ``observation["objects"]`` (float32), per road user the camera frame shows:
+
+- ``dx``, ``dy`` - position relative to the ego's, in the camera's (world-aligned) axes, / 40 m;
+- ``vx``, ``vy`` - velocity in the same axes, / 10 m/s;
+- ``kind`` - 0 car, 1 pedestrian; -1 marks an empty row (the rows after the last road user).
+
+What a perfect detector and tracker would report from the same frames.
+"""
+
+
 class CameraObservation(ObservationType):
-    """``{"image": (H, W, 3) uint8 RGB frame, "state": float32 ego kinematics}``."""
+    """``{"image": (H, W, 3) uint8 RGB frame, "state": float32 ego kinematics, "objects":
+    (ROAD_USER_ROWS, 5) float32 road users the frame shows}``."""
 
     def __init__(self, env: DrivingScenario, **kwargs) -> None:
         super().__init__(env)
@@ -91,11 +106,18 @@ class CameraObservation(ObservationType):
                     0, 255, shape=(self.camera.height, self.camera.width, 3), dtype=np.uint8
                 ),
                 "state": spaces.Box(STATE_LOW, STATE_HIGH, dtype=np.float32),
+                "objects": spaces.Box(
+                    -np.inf, np.inf, shape=(ROAD_USER_ROWS, len(ROAD_USER_FIELDS)), dtype=np.float32
+                ),
             }
         )
 
     def observe(self) -> dict[str, np.ndarray]:
-        return {"image": self.env.camera_image(), "state": self.env.ego_state()}
+        return {
+            "image": self.env.camera_image(),
+            "state": self.env.ego_state(),
+            "objects": self.env.visible_road_users(),
+        }
 
 
 class DrivingScenario(AbstractEnv):
@@ -393,6 +415,25 @@ class DrivingScenario(AbstractEnv):
             return True
         x0, y0, x1, y1 = self._blind_spot_pixels()
         return bool((low < (x0, y0)).any() or (high > (x1, y1)).any())
+
+    def visible_road_users(self) -> np.ndarray:
+        """``observation["objects"]``: the road users :meth:`camera_shows`, nearest first (see
+        ``ROAD_USER_FIELDS``)."""
+        ego = self.vehicle
+        rows = []
+        for user in self._other_road_users():
+            if not self.camera_shows(user):
+                continue
+            offset = (user.position - ego.position) / 40.0
+            velocity = user.speed * np.array([np.cos(user.heading), np.sin(user.heading)]) / 10.0
+            rows.append([*offset, *velocity, float(isinstance(user, Pedestrian))])
+        rows.sort(key=lambda row: row[0] ** 2 + row[1] ** 2)
+        table = np.zeros((ROAD_USER_ROWS, len(ROAD_USER_FIELDS)), np.float32)
+        table[:, -1] = -1.0
+        if rows:
+            rows = np.asarray(rows[:ROAD_USER_ROWS], np.float32)
+            table[: len(rows)] = rows
+        return table
 
     def _blind_spot_pixels(self) -> tuple[int, int, int, int]:
         """The blind-spot region in pixels: (x0, y0, x1, y1), x1 and y1 exclusive."""

@@ -151,6 +151,12 @@ class LeftTurnExpert:
     stays clear of everyone over ``horizon`` seconds is driven; if none is, the one with the
     largest clearance.
 
+    ``prediction`` says what the predictions use. ``intent``: what the simulator knows and the
+    frames do not show - each car's route and target speed, each pedestrian's remaining kerb
+    pause. ``visible``: only what two frames show - a car may take any way out of its lane, at
+    its speed or speeding up to ``VISIBLE_TOP_SPEED``; a pedestrian at the kerb may step off now.
+    A ``visible`` demonstrator's actions are then a function of what its policy can see.
+
     After each call ``crossing_clear`` says whether the *go* profile (cruise on, no car ahead to
     stop behind) was clear of everyone it knows of: the gap decision itself, which a policy has
     to read from its frames (``evaluation.learnability``).
@@ -158,6 +164,9 @@ class LeftTurnExpert:
 
     BRAKE_MAX = PedalEgo.BRAKE_MAX
     PERCEPTIONS = PERCEPTIONS
+    PREDICTIONS = ("intent", "visible")
+    VISIBLE_TOP_SPEED = 9.0
+    """The fastest a car is assumed to speed up to when its target speed is not known [m/s]."""
 
     def __init__(
         self,
@@ -168,10 +177,13 @@ class LeftTurnExpert:
         pedestrian_margin: float = 1.0,
         comfort_deceleration: float = 2.5,
         perception: str = "full",
+        prediction: str = "intent",
     ) -> None:
         if perception not in self.PERCEPTIONS:
             raise ValueError(f"perception must be one of {self.PERCEPTIONS}, got {perception!r}")
-        self.perception = perception
+        if prediction not in self.PREDICTIONS:
+            raise ValueError(f"prediction must be one of {self.PREDICTIONS}, got {prediction!r}")
+        self.perception, self.prediction = perception, prediction
         self.cruise_speed = cruise_speed
         self.dt = dt
         self.times = np.arange(dt, horizon + 1e-9, dt)
@@ -278,28 +290,28 @@ class LeftTurnExpert:
         positions, headings, extents = [], [], []
         network = env.road.network
         cars, walkers = self.known(env)
+        visible = self.prediction == "visible"
         for vehicle in cars:
-            route = list(vehicle.route or [])
-            if not route or route[0][:2] != vehicle.lane_index[:2]:
-                route = [vehicle.lane_index] + route  # the route may already omit this lane
             s0 = vehicle.lane.local_coordinates(vehicle.position)[0]
             speed = max(vehicle.speed, 0.0)
             profiles = [speed * self.times]
-            target = getattr(vehicle, "target_speed", speed)
+            target = self.VISIBLE_TOP_SPEED if visible else getattr(vehicle, "target_speed", speed)
             if speed < target - 1.0:  # a slow or stopped car may move off
                 speeding = np.minimum(speed + 1.5 * np.maximum(self.times - 1.0, 0.0), target)
                 profiles.append(np.cumsum(speeding * self.dt))
             extent = (vehicle.LENGTH / 2 + self.margin[0], vehicle.WIDTH / 2 + self.margin[1])
-            for distances in profiles:
-                pose = [
-                    network.position_heading_along_route(route, s0 + d, 0.0, vehicle.lane_index)
-                    for d in distances
-                ]
-                positions.append(np.array([p for p, _ in pose]))
-                headings.append(np.array([h for _, h in pose]))
-                extents.append(extent)
+            routes = ways_out(network, vehicle.lane_index) if visible else [_route_of(vehicle)]
+            for route in routes:
+                for distances in profiles:
+                    pose = [
+                        network.position_heading_along_route(route, s0 + d, 0.0, vehicle.lane_index)
+                        for d in distances
+                    ]
+                    positions.append(np.array([p for p, _ in pose]))
+                    headings.append(np.array([h for _, h in pose]))
+                    extents.append(extent)
         for pedestrian in walkers:
-            positions.append(pedestrian.position_after(self.times))
+            positions.append(pedestrian.position_after(self.times, kerb_pause=not visible))
             headings.append(np.full(len(self.times), pedestrian.heading))
             size = pedestrian.LENGTH / 2 + self.pedestrian_margin
             extents.append((size, size))
@@ -384,6 +396,31 @@ class LeftTurnExpert:
                 int(np.argmax(score)) if spare_pedestrians.any() else int(np.argmax(pedestrians))
             )
         return np.array([first[index]], dtype=np.float32)
+
+
+def _route_of(vehicle) -> list:
+    """A car's planned route, starting with the lane it is in."""
+    route = list(vehicle.route or [])
+    if not route or route[0][:2] != vehicle.lane_index[:2]:
+        route = [vehicle.lane_index] + route  # the route may already omit this lane
+    return route
+
+
+def ways_out(network, lane_index, depth: int = 2) -> list[list]:
+    """Every route of ``depth`` more lanes from ``lane_index``: where a car in that lane may go
+    when its planned route is not known."""
+    routes = [[lane_index]]
+    for _ in range(depth):
+        grown = []
+        for route in routes:
+            _, end, lane_id = route[-1]
+            following = network.graph.get(end, {})
+            if not following:
+                grown.append(route)
+            for after, lanes in following.items():
+                grown.append([*route, (end, after, lane_id if lane_id < len(lanes) else 0)])
+        routes = grown
+    return routes
 
 
 def make_expert(scenario: str, **options):

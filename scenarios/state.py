@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from scenarios.base import STATE_FIELDS
+
 GRAY_WEIGHTS = np.array([0.2989, 0.5870, 0.1140], dtype=np.float32)
 """ITU-R 601 luma weights, the ones highway-env's own ``GrayscaleObservation`` uses."""
 
@@ -53,3 +55,23 @@ class FrameStacker:
         state = policy_state(self._previous, image)
         self._previous = np.asarray(image)
         return state
+
+
+EGO_SCALES = {"speed": 10.0, "heading_error": 1.0, "lateral_offset": 4.0, "distance": 100.0}
+"""The ego's fields in the object state's first row, each divided by its scale."""
+EGO_KIND = 2.0
+"""The ``kind`` column of the ego's row (road users: 0 car, 1 pedestrian, -1 empty)."""
+
+
+def object_state(objects: np.ndarray, ego_state: np.ndarray) -> np.ndarray:
+    """The object-level policy state: ``(..., 1 + rows, 5)`` float32, the ego's row
+    (``EGO_SCALES``' fields scaled, then ``EGO_KIND``) above the road users the frame shows
+    (``observation["objects"]``). Batched inputs are accepted (any leading dimensions)."""
+    objects, ego_state = np.asarray(objects, np.float32), np.asarray(ego_state, np.float32)
+    columns = [STATE_FIELDS.index(name) for name in EGO_SCALES]
+    ego = ego_state[..., columns] / np.array(list(EGO_SCALES.values()), np.float32)
+    kind = np.full((*ego.shape[:-1], 1), EGO_KIND, np.float32)
+    ego_row = np.concatenate([ego, kind], axis=-1)[..., None, :]
+    if ego_row.shape[-1] != objects.shape[-1]:
+        raise ValueError(f"road-user rows have {objects.shape[-1]} columns, expected 5")
+    return np.concatenate([ego_row, objects], axis=-2)

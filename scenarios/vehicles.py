@@ -147,9 +147,11 @@ class Pedestrian(RoadObject):
     def on_carriageway(self) -> bool:
         return self.KERB < self.along < self.span - self.KERB
 
-    def position_after(self, times: np.ndarray) -> np.ndarray:
-        """Where the pedestrian will be after each of ``times`` seconds, (T, 2)."""
-        walked = np.maximum(times - self.wait, 0.0) * self.walk_speed
+    def position_after(self, times: np.ndarray, kerb_pause: bool = True) -> np.ndarray:
+        """Where the pedestrian will be after each of ``times`` seconds, (T, 2); with
+        ``kerb_pause`` false, as if the pause at the kerb ended now."""
+        wait = self.wait if kerb_pause else 0.0
+        walked = np.maximum(times - wait, 0.0) * self.walk_speed
         along = np.clip(self.along + walked, 0.0, self.span)
         return self.start + self.axis * along[:, None]
 

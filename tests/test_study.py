@@ -109,3 +109,16 @@ def test_a_profiles_training_traffic_reaches_recording_and_fine_tuning_only():
         options = {a for a in trial.command if a.startswith(traffic)}
         key = (trial.name.split("/")[0], trial.command[2])
         assert options == expected.get(key, set()), trial.name
+
+
+def test_the_demo_profile_runs_the_left_turn_on_the_object_level_actor():
+    profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=["left_turn"]))
+    commands = {t.name: t.command for t in plan(profile, root, datasets)}
+    assert "--policy=objects" in commands["left_turn/tebc"]
+    assert "--observation=objects" in commands["left_turn/pta-rlhg-s0"]
+    profile, root, datasets = resolve(StudyConfig(profile="demo"))
+    overtaking = {t.name: t.command for t in plan(profile, root, datasets)}
+    assert "--policy=pta" in overtaking["overtake/tebc"]
+    assert "--observation=frames" in overtaking["overtake/pta-rlhg-s0"]
+    with pytest.raises(ValueError, match="no object-level version"):
+        resolve(StudyConfig(profile="demo", scenarios=["left_turn"], baselines=["bc"]))

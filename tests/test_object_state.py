@@ -1,0 +1,222 @@
+"""The object-level policy state: what the scenarios report, what the datasets keep, what the
+object-level actor learns from, on the real simulator."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import scenarios
+from pipeline.agent import PolicyAgent
+from pipeline.dataset import features_for
+from pipeline.finetune import FinetuneConfig, finetune
+from pipeline.offline_data import load_transitions
+from pipeline.pretrain import PretrainConfig, pretrain
+from pipeline.record import RecordConfig, record
+from pipeline.replay import ReplayBuffer
+from pipeline.rollout import run_episode
+from policies.checkpoint import load_policy
+from policies.config import PolicyConfig
+from policies.networks import make_actor, make_critic
+from policies.td3 import TD3Config, TD3Learner
+from scenarios.base import ROAD_USER_ROWS
+from scenarios.experts import LeftTurnExpert, ways_out
+from scenarios.state import EGO_KIND, object_state
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "left_turn-demos"
+    record(RecordConfig(scenario="left_turn", episodes=3, dataset=str(root), seed=3))
+    return root
+
+
+def _drive(env, steps: int, pedal: float = 0.3) -> dict:
+    obs = None
+    for _ in range(steps):
+        obs, *_ = env.step(np.array([pedal], np.float32))
+    return obs
+
+
+@pytest.mark.parametrize("blind_spot", [False, "road_users"])
+def test_objects_list_exactly_the_road_users_the_frame_shows(blind_spot):
+    env = gym.make(scenarios.ENV_IDS["left_turn"], blind_spot=blind_spot)
+    env.reset(seed=11)
+    seen_some = False
+    for _ in range(6):
+        obs = _drive(env, 5)
+        base = env.unwrapped
+        ego = base.vehicle.position
+        shown = [u for u in base._other_road_users() if base.camera_shows(u)]
+        rows = obs["objects"][obs["objects"][:, 4] >= 0]
+        assert len(rows) == min(len(shown), ROAD_USER_ROWS)
+        expected = sorted(((u.position - ego) / 40.0).tolist() for u in shown)
+        np.testing.assert_allclose(sorted(rows[:, :2].tolist()), expected, atol=1e-5)
+        distances = np.hypot(rows[:, 0], rows[:, 1])
+        assert (np.diff(distances) >= 0).all(), "nearest first"
+        seen_some |= len(rows) > 0
+    assert seen_some
+    env.close()
+
+
+def test_the_blind_spot_hides_road_users_from_the_object_list():
+    views = {}
+    for blind_spot in (False, "road_users"):
+        env = gym.make(scenarios.ENV_IDS["left_turn"], blind_spot=blind_spot)
+        env.reset(seed=5)
+        counts = [int((_drive(env, 2)["objects"][:, 4] >= 0).sum()) for _ in range(40)]
+        views[blind_spot] = counts
+        env.close()
+    assert all(h <= s for h, s in zip(views["road_users"], views[False], strict=True))
+    assert sum(views["road_users"]) < sum(views[False])
+
+
+def test_object_state_puts_the_ego_first():
+    env = gym.make(scenarios.ENV_IDS["overtake"])
+    obs, _ = env.reset(seed=0)
+    state = object_state(obs["objects"], obs["state"])
+    assert state.shape == (1 + ROAD_USER_ROWS, 5) and state.dtype == np.float32
+    assert state[0, 4] == EGO_KIND
+    assert state[0, 0] == pytest.approx(obs["state"][0] / 10.0)
+    np.testing.assert_array_equal(state[1:], obs["objects"])
+    batch = object_state(np.stack([obs["objects"]] * 3), np.stack([obs["state"]] * 3))
+    np.testing.assert_array_equal(batch[1], state)
+    env.close()
+
+
+class ReplayActor(torch.nn.Module):
+    """Drives recorded actions and keeps the object states a policy is shown."""
+
+    config = PolicyConfig(kind="objects", scenario="left_turn")
+
+    def __init__(self, actions):
+        super().__init__()
+        self.actions, self.states = iter(actions), []
+
+    def forward(self, state):
+        self.states.append(state.numpy()[0].copy())
+        return torch.from_numpy(next(self.actions))[None]
+
+
+def test_dataset_object_states_equal_the_simulator_ones(demos):
+    transitions = load_transitions(demos, observation="objects")
+    episode0 = transitions.select(transitions.episode_index == 0)
+    actor = ReplayActor(episode0.action)
+    env = gym.make(scenarios.ENV_IDS["left_turn"])
+    _, summary = run_episode(env, None, 0, seed=3, agent=PolicyAgent(actor))
+    assert summary.steps == len(episode0)
+    np.testing.assert_array_equal(np.stack(actor.states), episode0.state)
+    np.testing.assert_array_equal(episode0.next_state[:-1], episode0.state[1:])
+    env.close()
+
+
+def test_a_dataset_without_objects_is_refused_in_one_line(tmp_path):
+    """A dataset recorded before the object list existed still loads for a pixel policy."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = features_for("pedal")
+    del features["observation.objects"]
+    old = LeRobotDataset.create("local/old", 5, features=features, root=tmp_path / "old")
+    for step in range(4):
+        frame = {
+            k: np.zeros(v["shape"], np.uint8 if v["dtype"] == "image" else v["dtype"])
+            for k, v in features.items()
+        }
+        frame["next.done"] = np.array([step == 3])
+        old.add_frame({**frame, "task": "left turn"})
+    old.save_episode()
+    old.finalize()
+    assert len(load_transitions(tmp_path / "old")) == 4
+    with pytest.raises(ValueError, match="no observation.objects") as error:
+        load_transitions(tmp_path / "old", observation="objects")
+    assert "\n" not in str(error.value)
+
+
+def test_object_actor_and_critics_learn_on_the_recorded_states(demos, one_thread):
+    data = load_transitions(demos, observation="objects")
+    config = PolicyConfig(kind="objects", scenario="left_turn", d_model=32, layers=1)
+    # gamma 0: the critics regress the recorded rewards, a fixed target they must fit
+    learner = TD3Learner(make_actor(config), make_critic(config), TD3Config(seed=0, gamma=0.0))
+    buffer = ReplayBuffer(len(data), state_shape=config.state_shape, state_dtype=np.float32, seed=0)
+    buffer.add_batch(
+        data.state,
+        data.action,
+        data.reward,
+        data.next_state,
+        data.done,
+        data.is_intervention,
+        data.policy_action,
+    )
+    batch = buffer.sample(len(data))
+    before = [p.detach().clone() for p in learner.actor.parameters()]
+    first = learner.update(batch)["critic_loss"]
+    for _ in range(300):
+        learner.update(buffer.sample(128))
+    assert learner.update(batch)["critic_loss"] < 0.5 * first
+    moved = [not torch.equal(a, b) for a, b in zip(before, learner.actor.parameters(), strict=True)]
+    assert all(moved), "every actor parameter receives a gradient"
+    action = learner.act(data.state[0])
+    assert action.shape == (1,) and -1 <= action[0] <= 1
+
+
+def test_replay_keeps_float_states_and_names_a_wrong_dtype():
+    buffer = ReplayBuffer(4, state_shape=(17, 5), state_dtype=np.float32)
+    state = np.full((17, 5), 0.25, np.float32)
+    buffer.add(state, [0.1], 1.0, state, False, False, [0.1])
+    np.testing.assert_array_equal(buffer.sample(1)["state"][0], state)
+    with pytest.raises(ValueError, match="state must be float32"):
+        buffer.add(state.astype(np.uint8), [0.1], 1.0, state, False, False, [0.1])
+
+
+def test_pretrain_and_finetune_an_object_level_policy(demos, tmp_path):
+    result = pretrain(
+        PretrainConfig(
+            dataset=str(demos),
+            policy="objects",
+            out=str(tmp_path / "bc"),
+            steps=300,
+            log_every=100,
+            eval_episodes=2,
+        )
+    )
+    assert result["final_train_loss"] < 0.5 * float(np.var(load_transitions(demos).action))
+    actor = load_policy(tmp_path / "bc" / "pretrained_model", scenario="left_turn", kind="objects")
+    assert actor.config.observation == "objects"
+    run = finetune(
+        FinetuneConfig(
+            scenario="left_turn",
+            method="pta-rlhg",
+            observation="objects",
+            init=str(tmp_path / "bc"),
+            demonstrations=str(demos),
+            dataset=str(tmp_path / "online"),
+            out=str(tmp_path / "ft"),
+            episodes=2,
+            learning_starts=32,
+        )
+    )
+    assert run["episodes"] == 2
+    online = load_transitions(tmp_path / "online", observation="objects")
+    assert online.state.shape[1:] == (1 + ROAD_USER_ROWS, 5)
+    with pytest.raises(ValueError, match="unknown observation"):
+        finetune(FinetuneConfig(scenario="left_turn", observation="lidar", out=str(tmp_path)))
+
+
+def test_a_visible_demonstrator_predicts_only_from_what_frames_show():
+    env = gym.make(scenarios.ENV_IDS["left_turn"])
+    env.reset(seed=2)
+    base = env.unwrapped
+    car = next(v for v in base.road.vehicles if v is not base.vehicle)
+    routes = ways_out(base.road.network, car.lane_index)
+    assert len(routes) > 1 and all(r[0] == car.lane_index for r in routes)
+    intent, visible = (LeftTurnExpert(prediction=p) for p in ("intent", "visible"))
+    walker = base.road.pedestrians[0]
+    walker.wait = 3.0
+    times = np.array([1.0, 2.0])
+    assert np.allclose(walker.position_after(times), walker.position)
+    assert not np.allclose(walker.position_after(times, kerb_pause=False), walker.position)
+    # every car has at least as many predicted futures as with its route known
+    assert len(visible._predictions(base)[0]) > len(intent._predictions(base)[0])
+    with pytest.raises(ValueError, match="prediction must be one of"):
+        LeftTurnExpert(prediction="psychic")
+    env.close()
