@@ -4,15 +4,15 @@ from an object list.
     python -m evaluation.learnability --scenario=left_turn --episodes=100 --held_out=20
 
 The surrogate human demonstrates (as ``make record`` does: training density, no blind spot) on
-``episodes`` training and ``held_out`` other episodes. At every step it keeps the policy state
-(the two stacked frames), the visible road users as an object list (position and velocity
-relative to the ego, pedestrian or car: what a perfect detector-tracker would give from the
-same frames), and the targets: the demonstrated ``action``, the ego's ``speed`` and, on the left
-turn, ``crossing_clear`` (``LeftTurnExpert.crossing_clear``: the gap decision itself). Each
-target is fitted by two learners with behaviour cloning's recipe (Adam, batch 128, random
-shifts for frames): ``frames`` - the scenario's PTA actor on the policy state - and
-``objects`` - a small set Transformer on the object list plus the ego's speed and distance.
-Reported: the fraction of variance explained on the training frames and on the held-out
+``episodes`` training and ``held_out`` other episodes. At every step it keeps both policy states
+- the two stacked frames and the object-level state (the ego's row and the road users the frames
+show: what a perfect detector-tracker would give from the same frames;
+``scenarios.state.object_state``) - and the targets: the demonstrated ``action``, the ego's
+``speed`` and, on the left turn, ``crossing_clear`` (``LeftTurnExpert.crossing_clear``: the gap
+decision itself). Each target is fitted by two learners with behaviour cloning's recipe (Adam,
+batch 128, random shifts for frames): ``frames`` - the scenario's PTA actor on the frames - and
+``objects`` - the object-level actor (``policies.networks.ObjectActor``) on the object-level
+state. Reported: the fraction of variance explained on the training frames and on the held-out
 episodes. A target that ``objects`` fits and ``frames`` does not is one the frames hold but the
 actor does not extract: a perception problem, not an imitation one. Writes ``metrics.json``.
 """
@@ -29,21 +29,21 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from guides.surrogate import SurrogateHuman
+from guides.surrogate import SurrogateConfig, SurrogateHuman
 from pipeline.cli import one_line_errors
-from pipeline.protocol import frame_options
+from pipeline.protocol import policy_options
 from policies.augment import random_shift
 from policies.config import PolicyConfig
-from policies.networks import make_actor, to_pixels
+from policies.networks import make_actor
 from scenarios import ENV_IDS
 from scenarios.base import STATE_FIELDS
-from scenarios.state import FrameStacker
+from scenarios.state import FrameStacker, object_state
 
 TARGETS = ("action", "speed", "crossing_clear")
 """What can be fitted; ``crossing_clear`` exists on the left turn only."""
 LEARNERS = ("frames", "objects")
-MAX_OBJECTS = 16
-"""Road users in the object list (the nearest visible ones; the rest are dropped)."""
+COLUMN = {"frames": "state", "objects": "objects"}
+"""The policy state each learner reads."""
 HELD_OUT_SEED_BASE = 500_000
 """Held-out episodes are reset from here on: disjoint from any training seed below it."""
 
@@ -58,10 +58,12 @@ class LearnabilityConfig:
     """Held-out episodes, reset from ``HELD_OUT_SEED_BASE + seed`` on."""
     seed: int = 0
     """Seeds the episodes, the weights and the batches."""
+    style: str = "auto"
+    """The demonstrator's style - auto, standard or cautious (``guides.surrogate.STYLES``)."""
     targets: list[str] = field(default_factory=lambda: list(TARGETS))
     """What to fit - action, speed, crossing_clear (left turn only; skipped on overtaking)."""
     learners: list[str] = field(default_factory=lambda: list(LEARNERS))
-    """Who fits it - frames (the PTA actor on the policy state), objects (the object list)."""
+    """Who fits it - frames (the PTA actor on the frames), objects (the object-level actor)."""
     steps: int = 4000
     """Gradient steps per fit (behaviour cloning's default)."""
     threads: int = 2
@@ -70,12 +72,14 @@ class LearnabilityConfig:
     """Folder for metrics.json."""
 
 
-def collect(scenario: str, seeds: list[int], desc: str) -> dict[str, np.ndarray]:
-    """The surrogate's demonstrations on ``seeds``: states, object lists, ego features, targets."""
+def collect(
+    scenario: str, seeds: list[int], desc: str, style: str = "auto"
+) -> dict[str, np.ndarray]:
+    """The surrogate's demonstrations on ``seeds``: both policy states and the targets."""
     env = gym.make(ENV_IDS[scenario], density=1.0)
-    guide = SurrogateHuman(scenario)
-    columns = {k: [] for k in ("state", "objects", "ego", "action", "speed", "crossing_clear")}
-    speed, distance = STATE_FIELDS.index("speed"), STATE_FIELDS.index("distance")
+    guide = SurrogateHuman(scenario, SurrogateConfig(style=style))
+    columns = {k: [] for k in ("state", "objects", "action", "speed", "crossing_clear")}
+    speed = STATE_FIELDS.index("speed")
     for k, seed in enumerate(tqdm(seeds, desc=desc)):
         obs, _ = env.reset(seed=seed)
         guide.reset(k)
@@ -83,8 +87,7 @@ def collect(scenario: str, seeds: list[int], desc: str) -> dict[str, np.ndarray]
         while not done:
             decision = guide(env, None)
             columns["state"].append(frames(obs["image"]))
-            columns["objects"].append(object_list(env.unwrapped))
-            columns["ego"].append([obs["state"][speed] / 10.0, obs["state"][distance] / 100.0])
+            columns["objects"].append(object_state(obs["objects"], obs["state"]))
             columns["action"].append(float(decision.action[0]))
             columns["speed"].append(float(obs["state"][speed]))
             columns["crossing_clear"].append(float(getattr(guide.expert, "crossing_clear", 0.0)))
@@ -92,50 +95,6 @@ def collect(scenario: str, seeds: list[int], desc: str) -> dict[str, np.ndarray]
             done = terminated or truncated
     env.close()
     return {k: np.asarray(v, np.uint8 if k == "state" else np.float32) for k, v in columns.items()}
-
-
-def object_list(base) -> np.ndarray:
-    """The road users the camera frame shows: (MAX_OBJECTS, 5) rows of relative position [40 m],
-    velocity [10 m/s] and kind (1 pedestrian, 0 car), nearest first; padding rows have kind -1."""
-    ego = base.vehicle
-    pedestrians = list(getattr(base.road, "pedestrians", []))
-    rows = []
-    for user in [v for v in base.road.vehicles if v is not ego] + pedestrians:
-        if not base.camera_shows(user):
-            continue
-        offset = (user.position - ego.position) / 40.0
-        velocity = user.speed * np.array([np.cos(user.heading), np.sin(user.heading)]) / 10.0
-        rows.append([*offset, *velocity, float(user in pedestrians)])
-    rows.sort(key=lambda row: row[0] ** 2 + row[1] ** 2)
-    padding = [[0.0, 0.0, 0.0, 0.0, -1.0]] * MAX_OBJECTS
-    return np.asarray((rows + padding)[:MAX_OBJECTS], np.float32)
-
-
-class ObjectLearner(torch.nn.Module):
-    """A set Transformer over the object list plus one ego token (so that a frame without
-    visible road users still has a token to attend to), each row with the ego's features;
-    max-pooled."""
-
-    EGO_ROW = (0.0, 0.0, 0.0, 0.0, 2.0)
-    """The ego token's object columns: at the origin, kind 2."""
-
-    def __init__(self, width: int = 64) -> None:
-        super().__init__()
-        self.embed = torch.nn.Linear(5 + 2, width)
-        layer = torch.nn.TransformerEncoderLayer(width, 4, 2 * width, 0.0, batch_first=True)
-        self.encoder = torch.nn.TransformerEncoder(layer, 2, enable_nested_tensor=False)
-        self.head = torch.nn.Sequential(
-            torch.nn.Linear(width + 2, 128), torch.nn.ReLU(), torch.nn.Linear(128, 1)
-        )
-
-    def forward(self, objects: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
-        ego_row = objects.new_tensor(self.EGO_ROW).expand(len(objects), 1, -1)
-        objects = torch.cat([ego_row, objects], dim=1)
-        rows = torch.cat([objects, ego[:, None].expand(-1, objects.shape[1], -1)], dim=-1)
-        padding = objects[..., 4] < 0
-        tokens = self.encoder(self.embed(rows), src_key_padding_mask=padding)
-        pooled = tokens.masked_fill(padding[..., None], -1e9).max(dim=1).values
-        return torch.tanh(self.head(torch.cat([pooled, ego], dim=-1)))
 
 
 def scaled_target(data: dict, target: str, top_speed: float) -> np.ndarray:
@@ -151,22 +110,17 @@ def fit(learner: str, scenario: str, train: dict, y: np.ndarray, steps: int, see
     """Behaviour cloning's recipe on one target; returns a prediction function."""
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
-    if learner == "frames":
-        options = frame_options(scenario)
-        model = make_actor(PolicyConfig(kind="pta", scenario=scenario, **options))
-        lr = 2e-4
-    else:
-        model, lr = ObjectLearner(), 3e-4
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    inputs = inputs_of(learner, train)
+    kind = "pta" if learner == "frames" else "objects"
+    model = make_actor(PolicyConfig(kind=kind, scenario=scenario, **policy_options(kind, scenario)))
+    optimizer = torch.optim.Adam(model.parameters(), lr=2e-4)
+    inputs = torch.from_numpy(train[COLUMN[learner]])
     targets = torch.from_numpy(y)[:, None]
     for _ in tqdm(range(steps), desc=f"fit {learner}", leave=False):
         rows = torch.randint(0, len(targets), (128,), generator=generator)
+        prepared = model.prepare(inputs[rows])
         if learner == "frames":
-            pixels = random_shift(to_pixels(inputs[0][rows]), 4, generator)
-            prediction = model.forward_prepared(pixels)
-        else:
-            prediction = model(inputs[0][rows], inputs[1][rows])
+            prepared = random_shift(prepared, 4, generator)
+        prediction = model.forward_prepared(prepared)
         loss = torch.mean((prediction - targets[rows]) ** 2)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -175,17 +129,11 @@ def fit(learner: str, scenario: str, train: dict, y: np.ndarray, steps: int, see
 
     @torch.inference_mode()
     def predict(data: dict) -> np.ndarray:
-        x = inputs_of(learner, data)
-        parts = [model(*(t[i : i + 512] for t in x)) for i in range(0, len(x[0]), 512)]
+        x = torch.from_numpy(data[COLUMN[learner]])
+        parts = [model(x[i : i + 512]) for i in range(0, len(x), 512)]
         return torch.cat(parts).numpy()[:, 0]
 
     return predict
-
-
-def inputs_of(learner: str, data: dict) -> tuple[torch.Tensor, ...]:
-    if learner == "frames":
-        return (torch.from_numpy(data["state"]),)
-    return torch.from_numpy(data["objects"]), torch.from_numpy(data["ego"])
 
 
 def explained_variance(prediction: np.ndarray, y: np.ndarray) -> float:
@@ -211,12 +159,16 @@ def learnability(config: LearnabilityConfig) -> dict:
     targets = [t for t in config.targets if t != "crossing_clear" or config.scenario == "left_turn"]
     torch.set_num_threads(config.threads)
     train = collect(
-        config.scenario, [config.seed + k for k in range(config.episodes)], "demonstrate (train)"
+        config.scenario,
+        [config.seed + k for k in range(config.episodes)],
+        "demonstrate (train)",
+        config.style,
     )
     held = collect(
         config.scenario,
         [HELD_OUT_SEED_BASE + config.seed + k for k in range(config.held_out)],
         "demonstrate (held out)",
+        config.style,
     )
     top_speed = max(float(train["speed"].max()), 1e-3)
     fitted = subset(train, 3000, config.seed)

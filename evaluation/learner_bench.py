@@ -24,10 +24,10 @@ import draccus
 import torch
 import torch.nn.functional as F
 
-from pipeline.protocol import frame_options
+from pipeline.protocol import policy_options
 from policies.config import PolicyConfig
 from policies.cpu import keep_freed_memory
-from policies.networks import Actor, TwinCritic, make_actor
+from policies.networks import Actor, make_actor, make_critic
 from policies.td3 import TD3Config, TD3Learner
 
 
@@ -45,12 +45,26 @@ class LearnerBenchConfig:
     """Where to write the results (None - print only)."""
 
 
+OBJECTS_PRESENT = 11
+"""Road users in view in the object-level bench states: the most seen in a left-turn
+demonstration (50 cautious surrogate demonstrations; the median is 5)."""
+
+
+def random_states(config: PolicyConfig, size: int, generator: torch.Generator) -> torch.Tensor:
+    """Random uint8 frames, or object-level rows with ``OBJECTS_PRESENT`` road users."""
+    if config.observation == "frames":
+        shape = (size, *config.state_shape)
+        return torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator)
+    rows = torch.rand(size, *config.state_shape, generator=generator) * 2 - 1
+    rows[:, 1:, -1] = (torch.arange(config.road_users) < OBJECTS_PRESENT).float() * 2 - 1
+    return rows
+
+
 def random_batch(config: PolicyConfig, size: int, generator: torch.Generator) -> dict:
-    """A replay batch of uint8 states with random actions, rewards and 25% interventions."""
-    shape = (size, config.frames, config.height, config.width)
+    """A replay batch of random states with random actions, rewards and 25% interventions."""
     return {
-        "state": torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator),
-        "next_state": torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator),
+        "state": random_states(config, size, generator),
+        "next_state": random_states(config, size, generator),
         "action": torch.rand(size, config.action_dim, generator=generator) * 2 - 1,
         "reward": torch.randn(size, generator=generator),
         "done": (torch.rand(size, generator=generator) < 0.05).float(),
@@ -108,14 +122,19 @@ def bc_step(actor: Actor, batch: dict) -> Callable[[], None]:
 
 
 def default_configs() -> dict[str, PolicyConfig]:
-    """Both actors on each scenario's frame (the left turn's is 160x90)."""
-    return {
+    """Both pixel actors on each scenario's frame (the left turn's is 160x90), and the
+    object-level actor."""
+    configs = {
         f"{kind} ({scenario})": PolicyConfig(
-            kind=kind, scenario=scenario, **frame_options(scenario)
+            kind=kind, scenario=scenario, **policy_options(kind, scenario)
         )
         for scenario in ("overtake", "left_turn")
         for kind in ("pta", "cnn")
     }
+    configs["objects"] = PolicyConfig(
+        kind="objects", scenario="left_turn", **policy_options("objects", "left_turn")
+    )
+    return configs
 
 
 def bench_learner(
@@ -131,7 +150,7 @@ def bench_learner(
     for name, config in configs.items():
         torch.manual_seed(0)
         data = random_batch(config, batch, generator)
-        learner = TD3Learner(make_actor(config), TwinCritic(config), TD3Config(batch_size=batch))
+        learner = TD3Learner(make_actor(config), make_critic(config), TD3Config(batch_size=batch))
         steps[name] = (bc_step(make_actor(config), data), lambda ln=learner, d=data: ln.update(d))
     runs: dict[str, dict[str, list[Run]]] = {name: {"bc": [], "td3": []} for name in configs}
     for _ in range(repeats):
@@ -145,7 +164,7 @@ def bench_learner(
         rows.append(
             {
                 "actor": name,
-                "tokens": config.tokens,
+                "tokens": config.tokens if config.observation == "frames" else OBJECTS_PRESENT + 1,
                 "d_model": config.d_model,
                 "bc_samples_per_s": batch * statistics.median(run.calls_per_s for run in bc),
                 "td3_updates_per_s": statistics.median(run.calls_per_s for run in td3),

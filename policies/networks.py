@@ -187,6 +187,9 @@ class RoadUserEncoder(nn.Module):
 
     def forward(self, rows: torch.Tensor) -> torch.Tensor:
         """``(B, 1 + N, 5)`` -> ``(B, d_model)``."""
+        # Rows after the last one present anywhere in the batch change nothing: leave them out.
+        used = (rows[..., -1] >= 0).any(dim=0).nonzero()
+        rows = rows[:, : int(used.max()) + 1]
         ego, users = rows[:, :1], rows[:, 1:]
         beside = torch.cat([users, ego.expand_as(users)], dim=-1)
         tokens = torch.cat([self.ego(ego), self.user(beside)], dim=1)
