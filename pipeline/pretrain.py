@@ -34,6 +34,11 @@ from policies.cpu import keep_freed_memory
 from policies.device import resolve_device
 from policies.networks import make_actor
 
+BC_LR = {"pta": 2e-4, "cnn": 2e-4, "objects": 1e-3}
+"""Behaviour cloning's default learning rate per actor kind: Table I's BC rate for the paper's
+actors; the object-level actor underfits at it (docs/experiments.md, "the left turn on object
+tokens")."""
+
 CHECKPOINT = "pretrained_model"
 """Subfolder of a run that holds its checkpoint (LeRobot's name)."""
 
@@ -51,8 +56,9 @@ class PretrainConfig:
     """Gradient steps (4000 x 128 samples - about 3 min for PTA on 2 cores)."""
     batch_size: int = 128
     """Samples per step."""
-    lr: float = 2e-4
-    """Adam learning rate (Table I's BC rate)."""
+    lr: float | None = None
+    """Adam learning rate (default - BC_LR, Table I's 2e-4 for the pixel actors, 1e-3 for the
+    object-level one)."""
     validation_fraction: float = 0.1
     """Fraction of the dataset's episodes held out for the validation loss."""
     log_every: int = 100
@@ -190,7 +196,8 @@ def _fit(actor, train: Transitions, val: Transitions, config: PretrainConfig, ou
     """Eq. 5 by Adam on batches (frames randomly shifted), validated every ``log_every`` steps;
     keeps the best validation weights if asked. Writes ``train_log.csv`` and TensorBoard curves."""
     device = next(actor.parameters()).device
-    optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
+    lr = BC_LR[actor.config.kind] if config.lr is None else config.lr
+    optimizer = torch.optim.Adam(actor.parameters(), lr=lr)
     rng = np.random.default_rng(config.seed)
     shifts = torch.Generator().manual_seed(config.seed)
     best_loss, best_step, best_weights = float("inf"), 0, None
@@ -228,6 +235,7 @@ def _fit(actor, train: Transitions, val: Transitions, config: PretrainConfig, ou
         actor.load_state_dict(best_weights)
     return {
         "optimizer": optimizer.state_dict(),
+        "lr": lr,
         "final_train_loss": curve[-1]["train_loss"],
         "final_validation_loss": curve[-1]["validation_loss"],
         "kept_step": best_step if kept else config.steps,
