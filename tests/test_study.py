@@ -116,6 +116,12 @@ def test_the_demo_profile_runs_the_left_turn_on_the_object_level_actor():
     commands = {t.name: t.command for t in plan(profile, root, datasets)}
     assert "--policy=objects" in commands["left_turn/tebc"]
     assert "--observation=objects" in commands["left_turn/pta-rlhg-s0"]
+    assert "--episodes=100" in commands["left_turn/record"]
+    profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=["left_turn"], demos=5))
+    assert (
+        "--episodes=5"
+        in {t.name: t.command for t in plan(profile, root, datasets)}["left_turn/record"]
+    )
     profile, root, datasets = resolve(StudyConfig(profile="demo"))
     overtaking = {t.name: t.command for t in plan(profile, root, datasets)}
     assert "--policy=pta" in overtaking["overtake/tebc"]
