@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from guides.surrogate import SurrogateConfig, SurrogateHuman
 from pipeline.cli import one_line_errors
+from pipeline.pretrain import BC_LR
 from pipeline.protocol import policy_options
 from policies.augment import random_shift
 from policies.config import PolicyConfig
@@ -112,7 +113,7 @@ def fit(learner: str, scenario: str, train: dict, y: np.ndarray, steps: int, see
     generator = torch.Generator().manual_seed(seed)
     kind = "pta" if learner == "frames" else "objects"
     model = make_actor(PolicyConfig(kind=kind, scenario=scenario, **policy_options(kind, scenario)))
-    optimizer = torch.optim.Adam(model.parameters(), lr=2e-4)
+    optimizer = torch.optim.Adam(model.parameters(), lr=BC_LR[kind])
     inputs = torch.from_numpy(train[COLUMN[learner]])
     targets = torch.from_numpy(y)[:, None]
     for _ in tqdm(range(steps), desc=f"fit {learner}", leave=False):
