@@ -24,7 +24,8 @@ class PolicyAgent:
         self.device = next(actor.parameters(), torch.empty(0)).device
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.frames = FrameStacker()
-        self.objects = getattr(getattr(actor, "config", None), "observation", None) == "objects"
+        config = getattr(actor, "config", None)  # a bare module reads frames
+        self.reads_objects = getattr(config, "observation", "frames") == "objects"
         self.last_state: np.ndarray | None = None
 
     def reset(self) -> None:
@@ -32,7 +33,7 @@ class PolicyAgent:
 
     @torch.inference_mode()
     def __call__(self, observation: dict) -> np.ndarray:
-        if self.objects:
+        if self.reads_objects:
             self.last_state = object_state(observation["objects"], observation["state"])
         else:
             self.last_state = self.frames(observation["image"])
