@@ -5,7 +5,7 @@
 It finds, anywhere under ``--runs``:
 - fine-tuning runs (a folder with ``run.json`` and ``episodes.csv``, written by ``make finetune``);
 - behaviour-cloning runs (a folder with ``pretrained_model/`` and ``train_log.csv``, written by
-  ``make pretrain``): BC for a CNN actor, TEBC for a PTA actor;
+  ``make pretrain``): BC for a CNN actor, TEBC for a Transformer one (PTA or object-level);
 - test results of either (a ``metrics.json`` written by ``make evaluate``; its ``checkpoint``
   names the run it tested).
 
@@ -120,7 +120,7 @@ def discover(root: Path) -> list[Run]:
         summary = folder / "eval.json"
         seed = json.loads(summary.read_text()).get("seed", 0) if summary.exists() else 0
         runs[folder.resolve()] = Run(
-            folder, policy["scenario"], "tebc" if policy["kind"] == "pta" else "bc", int(seed)
+            folder, policy["scenario"], "bc" if policy["kind"] == "cnn" else "tebc", int(seed)
         )
     for path in sorted(root.rglob("metrics.json")):
         result = json.loads(path.read_text())

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import scenarios
+from evaluation.report import discover
 from pipeline.agent import PolicyAgent
 from pipeline.dataset import features_for
 from pipeline.finetune import FinetuneConfig, finetune
@@ -198,6 +199,8 @@ def test_pretrain_and_finetune_an_object_level_policy(demos, tmp_path):
     assert run["episodes"] == 2
     online = load_transitions(tmp_path / "online", observation="objects")
     assert online.state.shape[1:] == (1 + ROAD_USER_ROWS, 5)
+    methods = {run.folder.name: run.method for run in discover(tmp_path)}
+    assert methods["bc"] == "tebc", "the report counts the object-level clone as TEBC"
     with pytest.raises(ValueError, match="unknown observation"):
         finetune(FinetuneConfig(scenario="left_turn", observation="lidar", out=str(tmp_path)))
 
