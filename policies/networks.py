@@ -258,10 +258,10 @@ class CriticHeads(nn.Module):
 
     members = 2
 
-    def __init__(self, features: int, config: PolicyConfig) -> None:
-        super().__init__()
-        self.config = config
-        sizes = [features + config.action_dim, *config.critic_hidden, 1]
+    def make_heads(self, features: int) -> None:
+        """The MLP layers on [``features`` encoder outputs, action], after the encoders (the
+        order their weights are drawn in)."""
+        sizes = [features + self.config.action_dim, *self.config.critic_hidden, 1]
         self.layers = nn.ModuleList(
             BatchedLinear(self.members, fan_in, fan_out)
             for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True)
@@ -290,8 +290,8 @@ class TwinCritic(CriticHeads):
     [features, action]. The two share no weights; the encoders are grouped convolutions."""
 
     def __init__(self, config: PolicyConfig) -> None:
-        rows, columns = config.feature_map
-        super().__init__(config.critic_channels[1] * rows * columns, config)
+        super().__init__()
+        self.config = config
         self.encoder = ConvEncoder(
             config.frames,
             config.critic_channels,
@@ -299,6 +299,8 @@ class TwinCritic(CriticHeads):
             config.strides,
             groups=self.members,
         )
+        rows, columns = config.feature_map
+        self.make_heads(config.critic_channels[1] * rows * columns)
 
     @staticmethod
     def prepare(state: torch.Tensor) -> torch.Tensor:
@@ -316,11 +318,13 @@ class ObjectTwinCritic(CriticHeads):
     (one Transformer block), its pooled tokens and the ego's row into its MLP head."""
 
     def __init__(self, config: PolicyConfig) -> None:
-        super().__init__(config.d_model + OBJECT_COLUMNS, config)
+        super().__init__()
+        self.config = config
         self.encoders = nn.ModuleList(
             RoadUserEncoder(config.d_model, config.heads, config.ff_dim, 1)
             for _ in range(self.members)
         )
+        self.make_heads(config.d_model + OBJECT_COLUMNS)
 
     prepare = staticmethod(prepare_objects)
 
