@@ -288,28 +288,14 @@ class LeftTurnExpert:
     def _predictions(self, env):
         """Positions (N, T, 2), headings (N, T), half extents (N, 2), is-pedestrian (N,)."""
         positions, headings, extents = [], [], []
-        network = env.road.network
         cars, walkers = self.known(env)
         visible = self.prediction == "visible"
         for vehicle in cars:
-            s0 = vehicle.lane.local_coordinates(vehicle.position)[0]
-            speed = max(vehicle.speed, 0.0)
-            profiles = [speed * self.times]
-            target = self.VISIBLE_TOP_SPEED if visible else getattr(vehicle, "target_speed", speed)
-            if speed < target - 1.0:  # a slow or stopped car may move off
-                speeding = np.minimum(speed + 1.5 * np.maximum(self.times - 1.0, 0.0), target)
-                profiles.append(np.cumsum(speeding * self.dt))
             extent = (vehicle.LENGTH / 2 + self.margin[0], vehicle.WIDTH / 2 + self.margin[1])
-            routes = ways_out(network, vehicle.lane_index) if visible else [_route_of(vehicle)]
-            for route in routes:
-                for distances in profiles:
-                    pose = [
-                        network.position_heading_along_route(route, s0 + d, 0.0, vehicle.lane_index)
-                        for d in distances
-                    ]
-                    positions.append(np.array([p for p, _ in pose]))
-                    headings.append(np.array([h for _, h in pose]))
-                    extents.append(extent)
+            for xy, heading in self._car_futures(env.road.network, vehicle, visible):
+                positions.append(xy)
+                headings.append(heading)
+                extents.append(extent)
         for pedestrian in walkers:
             positions.append(pedestrian.position_after(self.times, kerb_pause=not visible))
             headings.append(np.full(len(self.times), pedestrian.heading))
@@ -320,6 +306,28 @@ class LeftTurnExpert:
             empty = np.zeros((0, len(self.times)))
             return empty[..., None].repeat(2, -1), empty, np.zeros((0, 2)), np.zeros(0, bool)
         return np.array(positions), np.array(headings), np.array(extents), is_pedestrian
+
+    def _car_futures(self, network, vehicle, visible: bool) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Positions (T, 2) and headings (T,) of a car along each route it may take (its planned
+        one, or with ``visible`` every way out of its lane), at its speed and, if slow, speeding
+        up to its target speed (``VISIBLE_TOP_SPEED`` with ``visible``)."""
+        s0 = vehicle.lane.local_coordinates(vehicle.position)[0]
+        speed = max(vehicle.speed, 0.0)
+        profiles = [speed * self.times]
+        target = self.VISIBLE_TOP_SPEED if visible else getattr(vehicle, "target_speed", speed)
+        if speed < target - 1.0:  # a slow or stopped car may move off
+            speeding = np.minimum(speed + 1.5 * np.maximum(self.times - 1.0, 0.0), target)
+            profiles.append(np.cumsum(speeding * self.dt))
+        routes = ways_out(network, vehicle.lane_index) if visible else [_route_of(vehicle)]
+        futures = []
+        for route in routes:
+            for distances in profiles:
+                pose = [
+                    network.position_heading_along_route(route, s0 + d, 0.0, vehicle.lane_index)
+                    for d in distances
+                ]
+                futures.append((np.array([p for p, _ in pose]), np.array([h for _, h in pose])))
+        return futures
 
     def clearances(self, env, ego_xy, ego_heading) -> tuple[np.ndarray, np.ndarray]:
         """Smallest normalised separation per ego rollout from cars and from pedestrians.
