@@ -119,6 +119,11 @@ def road_user_probe(config: RoadUserProbeConfig) -> dict:
     blind_spot = protocol_blind_spot(TEST_BLIND_SPOT, config.density_low, config.density_high)
     torch.set_num_threads(config.threads)
     actor = load_policy(checkpoint_folder(config.checkpoint)).eval()
+    if actor.config.observation != "frames":
+        raise ValueError(
+            f"{config.checkpoint} holds an object-level policy: the probe redraws frames, which "
+            "it does not read"
+        )
     scenario = actor.config.scenario
     expert = make_expert(scenario, perception="camera")
     seeds = evaluation_seeds(0, config.episodes)

@@ -53,3 +53,17 @@ def test_removals_change_only_the_drawing():
         assert np.array_equal(render_without(base, None), real)
         env.step(np.array([0.0], np.float32))
     assert all(seen.values()), seen
+
+
+def test_an_object_level_policy_is_refused_in_one_line(tmp_path):
+    import pytest
+
+    from pipeline.protocol import policy_options
+
+    config = PolicyConfig(
+        kind="objects", scenario="left_turn", **policy_options("objects", "left_turn")
+    )
+    save_pretrained(make_actor(config), tmp_path / "objects")
+    with pytest.raises(ValueError, match="object-level policy") as error:
+        road_user_probe(RoadUserProbeConfig(checkpoint=str(tmp_path / "objects"), episodes=1))
+    assert "\n" not in str(error.value)
