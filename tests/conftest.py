@@ -17,3 +17,24 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+class ReplayActor(torch.nn.Module):
+    """Drives recorded actions and keeps the states a policy is shown (``config``: the policy
+    config the agent reads its observation from; none - frames)."""
+
+    def __init__(self, actions, config=None):
+        super().__init__()
+        self.actions, self.states = iter(actions), []
+        if config is not None:
+            self.config = config
+
+    def forward(self, state):
+        self.states.append(state.numpy()[0].copy())
+        return torch.from_numpy(next(self.actions))[None]
+
+
+@pytest.fixture
+def replay_actor():
+    """:class:`ReplayActor`, for tests that drive a recorded episode again."""
+    return ReplayActor

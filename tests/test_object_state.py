@@ -85,24 +85,10 @@ def test_object_state_puts_the_ego_first():
     env.close()
 
 
-class ReplayActor(torch.nn.Module):
-    """Drives recorded actions and keeps the object states a policy is shown."""
-
-    config = PolicyConfig(kind="objects", scenario="left_turn")
-
-    def __init__(self, actions):
-        super().__init__()
-        self.actions, self.states = iter(actions), []
-
-    def forward(self, state):
-        self.states.append(state.numpy()[0].copy())
-        return torch.from_numpy(next(self.actions))[None]
-
-
-def test_dataset_object_states_equal_the_simulator_ones(demos):
+def test_dataset_object_states_equal_the_simulator_ones(demos, replay_actor):
     transitions = load_transitions(demos, observation="objects")
     episode0 = transitions.select(transitions.episode_index == 0)
-    actor = ReplayActor(episode0.action)
+    actor = replay_actor(episode0.action, PolicyConfig(kind="objects", scenario="left_turn"))
     env = gym.make(scenarios.ENV_IDS["left_turn"])
     _, summary = run_episode(env, None, 0, seed=3, agent=PolicyAgent(actor))
     assert summary.steps == len(episode0)

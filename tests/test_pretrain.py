@@ -24,23 +24,11 @@ def demos(tmp_path_factory):
     return root
 
 
-class ReplayActor(torch.nn.Module):
-    """Drives recorded actions and keeps the states a policy is shown."""
-
-    def __init__(self, actions):
-        super().__init__()
-        self.actions, self.states = iter(actions), []
-
-    def forward(self, state):
-        self.states.append(state.numpy()[0].copy())
-        return torch.from_numpy(next(self.actions))[None]
-
-
-def test_dataset_states_equal_the_simulator_states(demos):
+def test_dataset_states_equal_the_simulator_states(demos, replay_actor):
     """The same preprocessing feeds BC and the policy in the simulator: identical tensors."""
     transitions = load_transitions(demos)
     episode0 = transitions.select(transitions.episode_index == 0)
-    actor = ReplayActor(episode0.action)
+    actor = replay_actor(episode0.action)
     env = gym.make(scenarios.ENV_IDS["overtake"])
     _, summary = run_episode(env, None, 0, seed=7, agent=PolicyAgent(actor))
     assert summary.steps == len(episode0)
