@@ -72,15 +72,8 @@ class Profile:
     """Scenarios whose policies read the object-level state: TEBC and every RL method on the
     object-level actor (``--policy=objects``, ``--observation=objects``) instead of the frames."""
 
-    object_demos: int | None = None
-    """Demonstrations recorded for the scenarios on objects (None - ``demos``)."""
-
     def observation(self, scenario: str) -> str:
         return "objects" if scenario in self.object_scenarios else "frames"
-
-    def demos_for(self, scenario: str) -> int:
-        on_objects = self.observation(scenario) == "objects"
-        return self.object_demos if on_objects and self.object_demos else self.demos
 
     def traffic_options(self, scenario: str, stage: str) -> list[str]:
         """The training-traffic options of ``stage`` (record or finetune) for ``scenario``."""
@@ -97,16 +90,15 @@ PROFILES = {
                      test_seeds=3),
     "quick": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=1, extra_blind_spots=("none", "empty")),
-    "demo": Profile(demos=20, bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
+    "demo": Profile(demos=100, bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
                     baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5,
-                    object_scenarios=("left_turn",), object_demos=100),
+                    object_scenarios=("overtake", "left_turn")),
 }  # fmt: skip
 """``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
-end-to-end pipeline on Overtake (``make demo``), on varied training traffic (docs/experiments.md,
-"varied training traffic" and "varied density in fine-tuning"); on the left turn
-(``make demo SCENARIO=left_turn``) with the object-level actor (docs/experiments.md, "the left
-turn on object tokens")."""
+end-to-end pipeline on Overtake (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn)
+with the object-level actor, 100 demonstrations and varied training traffic (docs/experiments.md,
+"overtaking on object tokens", "the left turn on object tokens", "varied training traffic")."""
 
 
 @dataclass
@@ -183,8 +175,6 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
-    if config.demos is not None:  # one count for every scenario
-        profile = replace(profile, object_demos=None)
     unknown = set(profile.methods) - set(METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
@@ -244,7 +234,7 @@ def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> T
         "pipeline.record",
         f"--scenario={scenario}",
         "--guide=surrogate",
-        f"--episodes={profile.demos_for(scenario)}",
+        f"--episodes={profile.demos}",
         f"--dataset={demos}",
         "--seed=0",
         *profile.traffic_options(scenario, "record"),

@@ -13,11 +13,11 @@ from guides.base import GuideDecision
 from scenarios.base import STATE_FIELDS
 from scenarios.experts import PERCEPTIONS, make_expert
 
-SURROGATE_PERCEPTION = {"overtake": "full", "left_turn": "camera"}
-"""What the surrogate decides from by default. On the left turn, the camera: its demonstrations
-are then a function of the frames the policy learns from, and it drives the test protocol at
-least as well as with every road user. On overtaking the full-perception demonstrator is what
-the measured ``make demo`` uses."""
+SURROGATE_PERCEPTION = {"overtake": "camera", "left_turn": "camera"}
+"""What the surrogate decides from by default: the camera, in both scenarios. Its
+demonstrations and corrections are then a function of what the policy's frames show (the
+object-level state is exactly that), and it drives the test protocol at least as well as with
+every road user."""
 
 STYLES = {
     "standard": {},
@@ -39,7 +39,7 @@ class SurrogateConfig:
     perception: str = "auto"
     """What its expert decides from - full (every road user), camera (only what the ego's camera
     frame shows; ``scenarios.experts.PERCEPTIONS``) or auto (the scenario's
-    ``SURROGATE_PERCEPTION`` - camera on the left turn, full on overtaking)."""
+    ``SURROGATE_PERCEPTION`` - camera in both scenarios)."""
     style: str = "auto"
     """How its expert drives - standard, cautious (left turn only; predictions from what the
     frames show, wider margins; ``STYLES``) or auto (``SURROGATE_STYLE`` - cautious on the left

@@ -21,6 +21,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.dataset import Frame, episode_columns
 from pipeline.writer import SUMMARIES
+from scenarios.base import STATE_FIELDS
 from scenarios.state import object_state, policy_state
 
 OBSERVATIONS = ("frames", "objects")
@@ -69,6 +70,19 @@ def shaped_reward(transitions: Transitions, penalty: float) -> np.ndarray:
     return transitions.reward - np.float32(penalty) * transitions.intervention_onsets()
 
 
+def check_object_features(root: Path, features: dict) -> None:
+    """A ``ValueError`` unless the dataset holds what the object-level state is made of."""
+    fix = "record the demonstrations again for an object-level policy"
+    if "observation.objects" not in features:
+        raise ValueError(f"{root} has no observation.objects (an earlier pta-rlhg): {fix}")
+    recorded = tuple(features["observation.state"].get("names") or ())
+    if recorded != STATE_FIELDS:
+        raise ValueError(
+            f"{root} records the ego state {list(recorded)}, not {list(STATE_FIELDS)} (an earlier "
+            f"pta-rlhg): {fix}"
+        )
+
+
 def load_transitions(
     root: Path, repo_id: str | None = None, observation: str = "frames"
 ) -> Transitions:
@@ -82,11 +96,8 @@ def load_transitions(
     dataset = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
     if "complementary_info.is_intervention" not in dataset.meta.features:
         raise ValueError(f"{root} was not recorded by pta-rlhg: no intervention flags")
-    if observation == "objects" and "observation.objects" not in dataset.meta.features:
-        raise ValueError(
-            f"{root} has no observation.objects (recorded by an earlier pta-rlhg): record the "
-            "demonstrations again for an object-level policy"
-        )
+    if observation == "objects":
+        check_object_features(root, dataset.meta.features)
     table = dataset.hf_dataset.with_format("numpy")
     episode = np.asarray(table["episode_index"]).reshape(-1).astype(np.int64)
     order = np.lexsort((np.asarray(table["frame_index"]).reshape(-1), episode))

@@ -186,14 +186,15 @@ class RoadUserEncoder(nn.Module):
         self.blocks = nn.ModuleList(TransformerBlock(d_model, heads, ff_dim) for _ in range(layers))
 
     def forward(self, rows: torch.Tensor) -> torch.Tensor:
-        """``(B, 1 + N, 5)`` -> ``(B, d_model)``."""
+        """``(B, 1 + N, 5)`` -> ``(B, d_model)``: row 0 is the ego's, the others road users
+        whose last column (kind) is negative where the row is empty."""
         # Rows after the last one present anywhere in the batch change nothing: leave them out.
-        used = (rows[..., -1] >= 0).any(dim=0).nonzero()
-        rows = rows[:, : int(used.max()) + 1]
-        ego, users = rows[:, :1], rows[:, 1:]
+        used = (rows[:, 1:, -1] >= 0).any(dim=0).nonzero()
+        ego, users = rows[:, :1], rows[:, 1 : 1 + (int(used.max()) + 1 if len(used) else 0)]
         beside = torch.cat([users, ego.expand_as(users)], dim=-1)
         tokens = torch.cat([self.ego(ego), self.user(beside)], dim=1)
-        present = rows[..., -1] >= 0
+        ego_present = torch.ones_like(ego[..., 0], dtype=torch.bool)
+        present = torch.cat([ego_present, users[..., -1] >= 0], dim=1)
         for block in self.blocks:
             tokens = block(tokens, present)
         return tokens.masked_fill(~present[..., None], float("-inf")).amax(dim=1)

@@ -29,6 +29,7 @@ STATE_FIELDS = (
     "last_action",
     "distance",
     "ttc",
+    "lane",
 )
 """Fields of ``observation["state"]`` (float32), in order:
 
@@ -38,11 +39,14 @@ STATE_FIELDS = (
 - ``longitudinal_acceleration`` / ``lateral_acceleration`` [m/s^2] over the last policy step;
 - ``last_action``, the executed command in [-1, 1] (steering or pedal), 0 at reset;
 - ``distance`` [m] travelled along the route (the paper's survival distance);
-- ``ttc`` [s], time to collision with the most critical road user (10 = none).
+- ``ttc`` [s], time to collision with the most critical road user (10 = none);
+- ``lane``, the lane the ego drives in, counted from the right from 1 (overtaking: the paper's
+  lane number; 1 where the route has one lane, as the left turn's). The frames show it through
+  the road's edges and markings; the object-level state needs it to know its destination lane.
 """
 
-STATE_LOW = np.array([0.0, -np.pi, -50.0, -100.0, -100.0, -1.0, 0.0, 0.0], dtype=np.float32)
-STATE_HIGH = np.array([50.0, np.pi, 50.0, 100.0, 100.0, 1.0, 1000.0, 10.0], dtype=np.float32)
+STATE_LOW = np.array([0.0, -np.pi, -50.0, -100.0, -100.0, -1.0, 0.0, 0.0, 1.0], dtype=np.float32)
+STATE_HIGH = np.array([50.0, np.pi, 50.0, 100.0, 100.0, 1.0, 1000.0, 10.0, 10.0], dtype=np.float32)
 """Bounds of the state fields; values are clipped into them (none is reached in normal driving)."""
 
 
@@ -285,6 +289,11 @@ class DrivingScenario(AbstractEnv):
         """(heading error [rad], lateral offset [m]) of the ego relative to its lane."""
         raise NotImplementedError
 
+    def lane_number(self) -> int:
+        """The ego's lane counted from the right from 1 (``STATE_FIELDS``' ``lane``): 1 unless
+        the scenario's road has several lanes in the ego's direction."""
+        return 1
+
     def _outcome_flags(self) -> Outcome:
         raise NotImplementedError
 
@@ -350,6 +359,7 @@ class DrivingScenario(AbstractEnv):
                 self._last_action,
                 self._distance,
                 self._ttc[0],
+                self.lane_number(),
             ],
             dtype=np.float32,
         ).clip(STATE_LOW, STATE_HIGH)

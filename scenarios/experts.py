@@ -66,8 +66,10 @@ class OvertakeExpert:
     """
 
     PERCEPTIONS = PERCEPTIONS
-    LANE_CHANGE_HEADING = 0.12
-    """Heading cap of a lane change [rad]: at ~10 m/s about 3.5 s for one lane."""
+    LANE_CHANGE_HEADING = 0.2
+    """Heading cap of a lane change [rad]: at ~10 m/s about 2 s for one lane. Deciding from the
+    camera, the expert then finishes every test-protocol episode (a slower change, 0.12, left it
+    in lane 2 at the route's end in 7%)."""
 
     def __init__(
         self,

@@ -140,6 +140,9 @@ class OvertakeEnv(DrivingScenario):
         3 = destination)."""
         return self.LANES - (self.vehicle if vehicle is None else vehicle).lane_index[2]
 
+    def lane_number(self) -> int:
+        return self.paper_lane()
+
     def _route_progress(self) -> float:
         return float(max(self.vehicle.position[0] - self.traffic.ego_start_x, 0.0))
 

@@ -57,21 +57,29 @@ class FrameStacker:
         return state
 
 
-EGO_SCALES = {"speed": 10.0, "heading_error": 1.0, "lateral_offset": 4.0, "distance": 100.0}
-"""The ego's fields in the object state's first row, each divided by its scale."""
-EGO_KIND = 2.0
-"""The ``kind`` column of the ego's row (road users: 0 car, 1 pedestrian, -1 empty)."""
+EGO_SCALES = {
+    "speed": 10.0,
+    "heading_error": 1.0,
+    "lateral_offset": 4.0,
+    "distance": 100.0,
+    "lane": 3.0,
+}
+"""The ego's fields in the object state's first row, each divided by its scale (as many as a
+road user's row has columns)."""
 
 
 def object_state(objects: np.ndarray, ego_state: np.ndarray) -> np.ndarray:
     """The object-level policy state: ``(..., 1 + rows, 5)`` float32, the ego's row
-    (``EGO_SCALES``' fields scaled, then ``EGO_KIND``) above the road users the frame shows
+    (``EGO_SCALES``' fields scaled) above the road users the frame shows
     (``observation["objects"]``). Batched inputs are accepted (any leading dimensions)."""
     objects, ego_state = np.asarray(objects, np.float32), np.asarray(ego_state, np.float32)
+    if ego_state.shape[-1] != len(STATE_FIELDS):
+        raise ValueError(
+            f"ego states have {ego_state.shape[-1]} fields, expected {len(STATE_FIELDS)} "
+            f"({', '.join(STATE_FIELDS)})"
+        )
     columns = [STATE_FIELDS.index(name) for name in EGO_SCALES]
-    ego = ego_state[..., columns] / np.array(list(EGO_SCALES.values()), np.float32)
-    kind = np.full((*ego.shape[:-1], 1), EGO_KIND, np.float32)
-    ego_row = np.concatenate([ego, kind], axis=-1)[..., None, :]
+    ego_row = ego_state[..., None, columns] / np.array(list(EGO_SCALES.values()), np.float32)
     if ego_row.shape[-1] != objects.shape[-1]:
         raise ValueError(f"road-user rows have {objects.shape[-1]} columns, expected 5")
     return np.concatenate([ego_row, objects], axis=-2)

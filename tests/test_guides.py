@@ -39,7 +39,7 @@ def test_surrogate_demonstrates_when_there_is_no_agent(overtake):
 
 def test_surrogate_leaves_an_expert_like_agent_alone(overtake):
     guide = SurrogateHuman("overtake")
-    expert = OvertakeExpert()
+    expert = OvertakeExpert(perception=guide.expert.perception)  # drives as the guide would
     for _ in range(25):
         decision = guide(overtake, expert(overtake))
         assert not decision.takeover
@@ -254,8 +254,8 @@ def test_the_surrogates_expert_decides_from_the_configured_perception():
         for perception in ("camera", "full"):
             guide = SurrogateHuman(scenario, SurrogateConfig(perception=perception))
             assert guide.expert.perception == perception
-    # by default the left turn's surrogate decides on what the frames show, overtaking's on all
+    # by default the surrogate decides on what the frames show, in both scenarios
     assert SurrogateHuman("left_turn").expert.perception == "camera"
-    assert SurrogateHuman("overtake").expert.perception == "full"
+    assert SurrogateHuman("overtake").expert.perception == "camera"
     with pytest.raises(ValueError, match="perception must be one of"):
         SurrogateHuman("left_turn", SurrogateConfig(perception="lidar"))

@@ -20,9 +20,9 @@ from policies.checkpoint import load_policy
 from policies.config import PolicyConfig
 from policies.networks import make_actor, make_critic
 from policies.td3 import TD3Config, TD3Learner
-from scenarios.base import ROAD_USER_ROWS
-from scenarios.experts import LeftTurnExpert, ways_out
-from scenarios.state import EGO_KIND, object_state
+from scenarios.base import ROAD_USER_ROWS, STATE_FIELDS
+from scenarios.experts import LeftTurnExpert, make_expert, ways_out
+from scenarios.state import object_state
 
 
 @pytest.fixture(scope="module")
@@ -77,8 +77,8 @@ def test_object_state_puts_the_ego_first():
     obs, _ = env.reset(seed=0)
     state = object_state(obs["objects"], obs["state"])
     assert state.shape == (1 + ROAD_USER_ROWS, 5) and state.dtype == np.float32
-    assert state[0, 4] == EGO_KIND
     assert state[0, 0] == pytest.approx(obs["state"][0] / 10.0)
+    assert state[0, 4] == pytest.approx(1 / 3), "the ego's lane (1 of 3) closes its row"
     np.testing.assert_array_equal(state[1:], obs["objects"])
     batch = object_state(np.stack([obs["objects"]] * 3), np.stack([obs["state"]] * 3))
     np.testing.assert_array_equal(batch[1], state)
@@ -97,12 +97,42 @@ def test_dataset_object_states_equal_the_simulator_ones(demos, replay_actor):
     env.close()
 
 
-def test_a_dataset_without_objects_is_refused_in_one_line(tmp_path):
-    """A dataset recorded before the object list existed still loads for a pixel policy."""
+def test_the_lane_field_follows_the_ego_through_both_lane_changes():
+    env = gym.make(scenarios.ENV_IDS["overtake"])
+    obs, _ = env.reset(seed=0)
+    expert = make_expert("overtake")
+    lanes, done = [], False
+    while not done:
+        lane = float(obs["state"][STATE_FIELDS.index("lane")])
+        if not lanes or lanes[-1] != lane:
+            lanes.append(lane)
+        obs, _, terminated, truncated, info = env.step(expert(env.unwrapped))
+        done = terminated or truncated
+    assert info["is_success"] and lanes == [1.0, 2.0, 3.0]
+    env.close()
+
+
+def _earlier_features(change: str) -> dict:
+    """The dataset features of an earlier pta-rlhg: without the object list, or without the
+    ego's lane in the state."""
+    features = features_for("pedal")
+    if change == "no objects":
+        del features["observation.objects"]
+    else:
+        state = features["observation.state"]
+        state["names"], state["shape"] = state["names"][:-1], (len(STATE_FIELDS) - 1,)
+    return features
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [("no objects", "no observation.objects"), ("no lane", "records the ego state")],
+)
+def test_a_dataset_recorded_earlier_is_refused_in_one_line(tmp_path, change, message):
+    """A dataset recorded before the object-level state existed still loads for a pixel policy."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    features = features_for("pedal")
-    del features["observation.objects"]
+    features = _earlier_features(change)
     old = LeRobotDataset.create("local/old", 5, features=features, root=tmp_path / "old")
     for step in range(4):
         frame = {
@@ -114,7 +144,7 @@ def test_a_dataset_without_objects_is_refused_in_one_line(tmp_path):
     old.save_episode()
     old.finalize()
     assert len(load_transitions(tmp_path / "old")) == 4
-    with pytest.raises(ValueError, match="no observation.objects") as error:
+    with pytest.raises(ValueError, match=message) as error:
         load_transitions(tmp_path / "old", observation="objects")
     assert "\n" not in str(error.value)
 

@@ -111,20 +111,22 @@ def test_a_profiles_training_traffic_reaches_recording_and_fine_tuning_only():
         assert options == expected.get(key, set()), trial.name
 
 
-def test_the_demo_profile_runs_the_left_turn_on_the_object_level_actor():
-    profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=["left_turn"]))
+def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
+    both = ["overtake", "left_turn"]
+    profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=both))
     commands = {t.name: t.command for t in plan(profile, root, datasets)}
-    assert "--policy=objects" in commands["left_turn/tebc"]
-    assert "--observation=objects" in commands["left_turn/pta-rlhg-s0"]
-    assert "--episodes=100" in commands["left_turn/record"]
+    for scenario in both:
+        assert "--policy=objects" in commands[f"{scenario}/tebc"]
+        assert "--observation=objects" in commands[f"{scenario}/pta-rlhg-s0"]
+        assert "--episodes=100" in commands[f"{scenario}/record"]
     profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=["left_turn"], demos=5))
     assert (
         "--episodes=5"
         in {t.name: t.command for t in plan(profile, root, datasets)}["left_turn/record"]
     )
-    profile, root, datasets = resolve(StudyConfig(profile="demo"))
-    overtaking = {t.name: t.command for t in plan(profile, root, datasets)}
-    assert "--policy=pta" in overtaking["overtake/tebc"]
-    assert "--observation=frames" in overtaking["overtake/pta-rlhg-s0"]
+    profile, root, datasets = resolve(StudyConfig(profile="quick"))
+    pixels = {t.name: t.command for t in plan(profile, root, datasets)}
+    assert "--policy=pta" in pixels["overtake/tebc"]
+    assert "--observation=frames" in pixels["overtake/pta-rlhg-s0"]
     with pytest.raises(ValueError, match="no object-level version"):
         resolve(StudyConfig(profile="demo", scenarios=["left_turn"], baselines=["bc"]))
