@@ -49,29 +49,33 @@ def test_transitions_split_by_episode_and_shape_the_reward_at_onset_only(demos):
     np.testing.assert_allclose(shaped - transitions.reward, [0, -1, 0, 0, -1, -1])
 
 
-def test_a_tiny_real_bc_run_lowers_the_loss_and_saves_a_loadable_policy(demos, tmp_path):
+def test_a_tiny_real_bc_run_fits_the_demonstrations_and_saves_a_loadable_policy(demos, tmp_path):
     out = tmp_path / "bc"
     config = PretrainConfig(
         dataset=str(demos),
         policy="pta",
         out=str(out),
-        steps=40,
+        steps=200,
         batch_size=32,
-        log_every=10,
+        log_every=50,
         eval_episodes=2,
         lr=1e-3,
+        keep_best=False,  # the fit on the training frames is the point here
     )
     result = pretrain(config)
     curve = (out / "train_log.csv").read_text().splitlines()
     assert len(curve) == 1 + 4
-    first, last = (float(curve[i].split(",")[1]) for i in (1, -1))
-    assert last < first
+    data = load_transitions(demos)
+    actor = load_policy(out / "pretrained_model", scenario="overtake")
+    with torch.inference_mode():
+        fitted = torch.from_numpy(data.action) - actor(torch.from_numpy(data.state))
+    # an untrained actor outputs ~0 (its last layer starts within +-3e-3): its error is E[a^2]
+    assert (fitted**2).mean() < 0.9 * (data.action**2).mean()
     assert result["evaluation"]["episodes"] == 2
     assert min(result["evaluation"]["seeds"]) >= TEST_SEED_BASE
     assert json.loads((out / "eval.json").read_text())["policy"] == "pta"
     assert any((out / "tensorboard").iterdir())
-    actor = load_policy(out / "pretrained_model", scenario="overtake")
-    state = load_transitions(demos).state[:8]
+    state = data.state[:8]
     again = pretrain(config)["final_train_loss"]
     assert again == result["final_train_loss"], "seeded and deterministic on the CPU"
     with torch.inference_mode():
