@@ -190,7 +190,8 @@ class RoadUserEncoder(nn.Module):
         whose last column (kind) is negative where the row is empty."""
         # Rows after the last one present anywhere in the batch change nothing: leave them out.
         used = (rows[:, 1:, -1] >= 0).any(dim=0).nonzero()
-        ego, users = rows[:, :1], rows[:, 1 : 1 + (int(used.max()) + 1 if len(used) else 0)]
+        count = int(used.max()) + 1 if len(used) else 0
+        ego, users = rows[:, :1], rows[:, 1 : 1 + count]
         beside = torch.cat([users, ego.expand_as(users)], dim=-1)
         tokens = torch.cat([self.ego(ego), self.user(beside)], dim=1)
         ego_present = torch.ones_like(ego[..., 0], dtype=torch.bool)

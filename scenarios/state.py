@@ -73,11 +73,6 @@ def object_state(objects: np.ndarray, ego_state: np.ndarray) -> np.ndarray:
     (``EGO_SCALES``' fields scaled) above the road users the frame shows
     (``observation["objects"]``). Batched inputs are accepted (any leading dimensions)."""
     objects, ego_state = np.asarray(objects, np.float32), np.asarray(ego_state, np.float32)
-    if ego_state.shape[-1] != len(STATE_FIELDS):
-        raise ValueError(
-            f"ego states have {ego_state.shape[-1]} fields, expected {len(STATE_FIELDS)} "
-            f"({', '.join(STATE_FIELDS)})"
-        )
     columns = [STATE_FIELDS.index(name) for name in EGO_SCALES]
     ego_row = ego_state[..., None, columns] / np.array(list(EGO_SCALES.values()), np.float32)
     if ego_row.shape[-1] != objects.shape[-1]:

@@ -68,9 +68,9 @@ def test_a_tiny_real_bc_run_fits_the_demonstrations_and_saves_a_loadable_policy(
     data = load_transitions(demos)
     actor = load_policy(out / "pretrained_model", scenario="overtake")
     with torch.inference_mode():
-        fitted = torch.from_numpy(data.action) - actor(torch.from_numpy(data.state))
+        residual = torch.from_numpy(data.action) - actor(torch.from_numpy(data.state))
     # an untrained actor outputs ~0 (its last layer starts within +-3e-3): its error is E[a^2]
-    assert (fitted**2).mean() < 0.9 * (data.action**2).mean()
+    assert (residual**2).mean() < 0.9 * (data.action**2).mean()
     assert result["evaluation"]["episodes"] == 2
     assert min(result["evaluation"]["seeds"]) >= TEST_SEED_BASE
     assert json.loads((out / "eval.json").read_text())["policy"] == "pta"
