@@ -47,8 +47,9 @@ class SurrogateConfig:
     ttc_threshold: float = 1.5
     """Danger - take over when the time to collision falls below this [s]."""
     lateral_limit: float = 1.6
-    """Danger (overtaking) - imminent route-off when |lateral offset| from the lane centre is
-    above this while the expert does not want to change lane here [m]."""
+    """Danger (overtaking) - imminent route-off when the ego is this far from the centre of the
+    lane the expert steers for and moving further away [m] (``OvertakeExpert.drifting``; a lane
+    change closes on its target lane and is not danger)."""
     heading_limit: float = 0.25
     """Danger - imminent route-off when |heading error| exceeds this [rad]."""
     danger_disagreement: float = 0.2
@@ -119,15 +120,14 @@ class SurrogateHuman:
     def review(self, summary) -> bool:
         return True
 
-    def _danger(self, env, expert_action: np.ndarray) -> bool:
+    def _danger(self, env) -> bool:
         state = env.unwrapped.ego_state()
         ttc = state[STATE_FIELDS.index("ttc")]
         heading = abs(state[STATE_FIELDS.index("heading_error")])
-        lateral = abs(state[STATE_FIELDS.index("lateral_offset")])
         c = self.config
-        steering_scenario = env.unwrapped.ACTION_NAME == "steering"
+        drifting = getattr(self.expert, "drifting", None)
         off_route = heading > c.heading_limit or (
-            steering_scenario and lateral > c.lateral_limit and abs(expert_action[0]) < 0.2
+            drifting is not None and drifting(env, c.lateral_limit)
         )
         return bool(ttc < c.ttc_threshold or off_route)
 
@@ -142,7 +142,7 @@ class SurrogateHuman:
         c = self.config
         if self._in_control_reason is not None:
             self._held += 1
-            calm = not self._danger(env, expert_action)
+            calm = not self._danger(env)
             agrees = abs(float(expert_action[0] - agent_action[0])) < c.disagreement
             if self._held >= c.min_hold and calm and agrees:
                 self._in_control_reason = None
@@ -153,7 +153,7 @@ class SurrogateHuman:
         gap = abs(float(expert_action[0] - agent_action[0]))
         self._disagreeing = self._disagreeing + 1 if gap > c.disagreement else 0
         if self._pending is None:
-            if gap > c.danger_disagreement and self._danger(env, expert_action):
+            if gap > c.danger_disagreement and self._danger(env):
                 self._pending = (c.reaction_delay, "danger")
             elif self._disagreeing >= c.disagreement_steps:
                 self._pending = (c.reaction_delay, "disagreement")

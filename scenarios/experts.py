@@ -71,6 +71,10 @@ class OvertakeExpert:
     camera, the expert then finishes every test-protocol episode (a slower change, 0.12, left it
     in lane 2 at the route's end in 7%)."""
 
+    DRIFT_SPEED = 0.5
+    """Lateral speed away from the target lane's centre above which :meth:`drifting` counts the
+    ego as leaving it [m/s] (lane keeping's own sway stays below)."""
+
     def __init__(
         self,
         front_margin: float = 6.0,
@@ -119,6 +123,22 @@ class OvertakeExpert:
                 if gap < self.rear_margin + self.rear_headway * closing:
                     return False
         return True
+
+    def drifting(self, env, limit: float) -> bool:
+        """Whether the ego is more than ``limit`` [m] from the centre of the lane this expert
+        steers for and moving further away (faster than :data:`DRIFT_SPEED`): leaving the road
+        or the route, not changing lane.
+
+        Mid-change the ego is far from its old lane's centre while the expert holds the
+        crossing heading with little steering; it is then closing on the target lane."""
+        env = _unwrap(env)
+        ego = env.vehicle
+        target = env.paper_lane() if self.target_lane is None else self.target_lane
+        lane = self._lane(env, target)
+        longitudinal, lateral = lane.local_coordinates(ego.position)
+        relative_heading = wrap_to_pi(ego.heading - lane.heading_at(longitudinal))
+        away = ego.speed * np.sin(relative_heading) * np.sign(lateral)
+        return bool(abs(lateral) > limit and away > self.DRIFT_SPEED)
 
     def __call__(self, env) -> np.ndarray:
         env = _unwrap(env)

@@ -62,6 +62,39 @@ def test_surrogate_takes_over_after_disagreement_and_reaction_delay(overtake):
     assert all(flags[first : first + config.min_hold])
 
 
+@pytest.mark.parametrize("bias", [0.25, -0.25])
+def test_a_lane_change_is_not_danger_but_drifting_off_the_road_is(bias):
+    """An agent a quarter off the expert's steering (within the disagreement rule) changes lane
+    twice and is never taken over: mid-change the ego is far from its old lane's centre while
+    holding the crossing heading, which is not a route-off. Steering steadily to the right, it
+    is taken over for danger before it leaves the road."""
+    env = gym.make(scenarios.ENV_IDS["overtake"])
+    env.reset(seed=0)
+    config = SurrogateConfig(ttc_threshold=0.0, action_noise=0.0)
+    guide = SurrogateHuman("overtake", config)
+    expert = OvertakeExpert(perception=guide.expert.perception)
+    lanes, done = set(), False
+    while not done:
+        action = np.clip(expert(env) + bias, -1.0, 1.0).astype(np.float32)
+        assert not guide(env, action).takeover
+        _, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        lanes.add(env.unwrapped.paper_lane())
+    assert lanes == {1, 2, 3} and info["is_success"]
+
+    env.reset(seed=0)
+    guide = SurrogateHuman("overtake", config)
+    right = np.array([0.3], np.float32)
+    decisions, done = [], False
+    while not done:
+        decisions.append(guide(env, right))
+        _, _, terminated, truncated, info = env.step(right)
+        done = terminated or truncated
+    assert info["route_off"]
+    takeovers = [d.reason for d in decisions if d.takeover]
+    assert takeovers and takeovers[0] == "danger"
+
+
 def test_tired_surrogate_stops_intervening(overtake):
     guide = SurrogateHuman("overtake", SurrogateConfig(fatigue=0.0))
     guide.reset(episode=3)
