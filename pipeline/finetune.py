@@ -56,7 +56,6 @@ from policies.config import PolicyConfig
 from policies.cpu import keep_freed_memory
 from policies.device import resolve_device
 from policies.networks import make_actor, make_critic
-from policies.td3 import BATCH_KEYS as TD3_BATCH_KEYS
 from policies.td3 import TD3Config, TD3Learner
 from scenarios import ENV_IDS
 from scenarios.config import RewardConfig
@@ -143,10 +142,6 @@ class FinetuneConfig:
     """Final episodes without guidance (default - 100, or the last fifth of shorter runs)."""
     penalty: float = 1.0
     """r_penalty of Eq. 16, subtracted on the first step of each intervention."""
-    correction_lead: int = 0
-    """Steps before each takeover that the guide's first action also labels for the actor's
-    supervised term (Eq. 15): a guide takes over a reaction time after it saw the agent err
-    (the surrogate 4 steps - 0.8 s - after a disagreement began). 0 - the intervened steps only."""
     random_steps: int = 500
     """Steps of uniform random actions before a from-scratch actor drives (not for pretrained)."""
     learning_starts: int = 256
@@ -239,16 +234,13 @@ def build_learner(config: FinetuneConfig, method: Method, device: torch.device) 
 
 
 def to_batch(sample: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    return {k: torch.from_numpy(np.ascontiguousarray(sample[k])) for k in TD3_BATCH_KEYS}
+    keys = ("state", "action", "reward", "next_state", "done", "is_intervention", "weight")
+    return {k: torch.from_numpy(np.ascontiguousarray(sample[k])) for k in keys}
 
 
-def add_to_buffer(
-    buffer: ReplayBuffer, data: Transitions, penalty: float | None, lead: int = 0
-) -> None:
-    """Transitions whose successor is known; the critic learns the shaped reward (Eq. 16), the
-    actor's supervised term the guide's labels (``Transitions.guide_labels`` with ``lead``)."""
+def add_to_buffer(buffer: ReplayBuffer, data: Transitions, penalty: float | None) -> None:
+    """Transitions whose successor is known; the critic learns the shaped reward (Eq. 16)."""
     reward = shaped_reward(data, penalty) if penalty is not None else data.reward
-    label, labelled = data.guide_labels(lead)
     keep = data.bootstrap
     if keep.any():
         buffer.add_batch(
@@ -259,8 +251,6 @@ def add_to_buffer(
             data.done[keep],
             data.is_intervention[keep],
             data.policy_action[keep],
-            label=label[keep],
-            labelled=labelled[keep],
         )
 
 
@@ -474,7 +464,7 @@ class OnlineLoop:
             frames, _dataset_summary(summary, guide, self.session.run_id, config)
         )
         kill_point("episode_journaled")
-        add_to_buffer(self.buffer, data, self.penalty, self.config.correction_lead)
+        add_to_buffer(self.buffer, data, self.penalty)
         progress = Progress(episode + 1, progress.steps + len(frames))
         updates = len(frames) * config.updates_per_step
         if guide is not None:
@@ -618,7 +608,7 @@ def _resume(config, learner, buffer, penalty, run_id, rng) -> Progress:
     data = load_transitions(dataset, observation=config.observation) if ours else None
     if ours:
         mask = np.isin(data.episode_index, sorted(s["index"] for s in ours))
-        add_to_buffer(buffer, data.select(mask), penalty, config.correction_lead)
+        add_to_buffer(buffer, data.select(mask), penalty)
         steps = int(mask.sum())
     # episodes driven after the checkpoint are in the dataset and the buffer: keep counting
     checkpointed = state["episodes"] if state is not None else 0

@@ -64,21 +64,6 @@ class Transitions:
         starts = np.concatenate([[True], self.episode_index[1:] != self.episode_index[:-1]])
         return self.is_intervention & (~previous | starts)
 
-    def guide_labels(self, lead: int) -> tuple[np.ndarray, np.ndarray]:
-        """The supervised targets of Eq. 15: ``(label (N, A), labelled (N,) bool)``.
-
-        Where the guide was in control the label is its action. The ``lead`` steps before each
-        takeover, while the agent still drove, are labelled with the action the guide took over
-        with: a guide takes over a reaction time after it saw the agent err, so its correction
-        answers those states too - the ones where the agent's mistake was made."""
-        label, labelled = self.action.copy(), self.is_intervention.copy()
-        for onset in np.flatnonzero(self.intervention_onsets()):
-            for step in range(onset - 1, max(onset - lead, 0) - 1, -1):
-                if self.episode_index[step] != self.episode_index[onset] or labelled[step]:
-                    break  # the episode's start, or the guide's previous takeover
-                label[step], labelled[step] = self.action[onset], True
-        return label, labelled
-
 
 def shaped_reward(transitions: Transitions, penalty: float) -> np.ndarray:
     """Eq. 16: ``r_t - r_penalty`` on the first step of each intervention, ``r_t`` elsewhere."""

@@ -4,9 +4,7 @@ Priority of transition i (Hug-RL style prioritized replay, paper Sec. III):
 
     p_i = (|td_i| + eps + human_bonus * I_i) ** alpha
 
-where ``I_i`` is 1 when the transition carries a human label (``labelled``: the human was in
-control at that step, or it is one of the steps just before a takeover that the correction
-labels; ``pipeline.offline_data.Transitions.guide_labels``). A new transition gets the largest
+where ``I_i`` is 1 when a human was in control at that step. A new transition gets the largest
 ``|td| + eps`` seen so far in place of ``|td_i|``, so it is replayed at least once soon. Sampling
 is stratified over the sum tree: P(i) = p_i / sum_j p_j, and the importance-sampling weight is
 ``w_i = (N * P(i)) ** -beta``, divided by the largest weight in the batch. ``beta`` moves toward
@@ -22,26 +20,11 @@ from __future__ import annotations
 
 import numpy as np
 
-KEYS = (
-    "state",
-    "action",
-    "reward",
-    "next_state",
-    "done",
-    "is_intervention",
-    "policy_action",
-    "label",
-    "labelled",
-)
-"""Stored per transition; ``label`` / ``labelled`` are the supervised target of Eq. 15 and
-where there is one (default: the executed action where the guide was in control)."""
+KEYS = ("state", "action", "reward", "next_state", "done", "is_intervention", "policy_action")
 
 
-def _pack(state, action, reward, next_state, done, is_intervention, policy_action, label, labelled):
-    label = action if label is None else label
-    labelled = is_intervention if labelled is None else labelled
-    values = (state, action, reward, next_state, done, is_intervention, policy_action, label)
-    return dict(zip(KEYS, (*values, labelled), strict=True))
+def _pack(*values) -> dict:
+    return dict(zip(KEYS, values, strict=True))
 
 
 class SumTree:
@@ -105,7 +88,7 @@ class SumTree:
 
 
 class ReplayBuffer:
-    """Circular replay buffer of (s, a, r, s', done, I, a_policy, label), uniform or prioritized."""
+    """Circular replay buffer of (s, a, r, s', done, I, a_policy), uniform or prioritized."""
 
     def __init__(
         self,
@@ -146,8 +129,6 @@ class ReplayBuffer:
             "done": np.zeros(n, dtype=bool),
             "is_intervention": np.zeros(n, dtype=bool),
             "policy_action": np.zeros((n, *a), dtype=np.float32),
-            "label": np.zeros((n, *a), dtype=np.float32),
-            "labelled": np.zeros(n, dtype=bool),
         }
         self._item_shapes = {k: v.shape[1:] for k, v in self._data.items()}
         self.tree = SumTree(self.capacity)
@@ -158,43 +139,16 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self._size
 
-    def add(
-        self,
-        state,
-        action,
-        reward,
-        next_state,
-        done,
-        is_intervention,
-        policy_action,
-        *,
-        label=None,
-        labelled=None,
-    ) -> None:
-        """Store one transition (``label`` / ``labelled`` default to ``action`` /
-        ``is_intervention``)."""
-        item = _pack(
-            state, action, reward, next_state, done, is_intervention, policy_action, label, labelled
-        )
+    def add(self, state, action, reward, next_state, done, is_intervention, policy_action) -> None:
+        """Store one transition."""
+        item = _pack(state, action, reward, next_state, done, is_intervention, policy_action)
         self._write({k: self._check(k, v, batched=False)[None] for k, v in item.items()})
 
     def add_batch(
-        self,
-        state,
-        action,
-        reward,
-        next_state,
-        done,
-        is_intervention,
-        policy_action,
-        *,
-        label=None,
-        labelled=None,
+        self, state, action, reward, next_state, done, is_intervention, policy_action
     ) -> None:
         """Store n transitions at once (arrays with a leading n axis), e.g. a whole episode."""
-        batch = _pack(
-            state, action, reward, next_state, done, is_intervention, policy_action, label, labelled
-        )
+        batch = _pack(state, action, reward, next_state, done, is_intervention, policy_action)
         batch = {k: self._check(k, v, batched=True) for k, v in batch.items()}
         lengths = {len(v) for v in batch.values()}
         if len(lengths) != 1:
@@ -221,7 +175,7 @@ class ReplayBuffer:
             index = self.rng.integers(0, self._size, size=batch_size)
             weight = np.ones(batch_size, dtype=np.float32)
         out = {k: v[index] for k, v in self._data.items()}
-        for k in ("done", "is_intervention", "labelled"):
+        for k in ("done", "is_intervention"):
             out[k] = out[k].astype(np.float32)
         out["weight"] = weight
         out["index"] = index
@@ -241,10 +195,10 @@ class ReplayBuffer:
             return
         error += self.eps
         self._max_error = max(self._max_error, float(error.max()))
-        self.tree.update(index, self._priority(error, self._data["labelled"][index]))
+        self.tree.update(index, self._priority(error, self._data["is_intervention"][index]))
 
-    def _priority(self, error: np.ndarray, labelled: np.ndarray) -> np.ndarray:
-        return (error + self.human_bonus * labelled) ** self.alpha
+    def _priority(self, error: np.ndarray, is_intervention: np.ndarray) -> np.ndarray:
+        return (error + self.human_bonus * is_intervention) ** self.alpha
 
     def _check(self, key: str, value, batched: bool) -> np.ndarray:
         arr = np.asarray(value)
@@ -273,4 +227,4 @@ class ReplayBuffer:
         self._size = min(self._size + n, self.capacity)
         if self.prioritized:
             error = np.full(n, self._max_error)
-            self.tree.update(index, self._priority(error, batch["labelled"]))
+            self.tree.update(index, self._priority(error, batch["is_intervention"]))

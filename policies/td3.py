@@ -7,11 +7,10 @@ One :meth:`TD3Learner.update` is one pass of Algorithm 1's update lines on a sam
   human's ``a^H`` wherever the human intervened (Eq. 10/14), weighted by the prioritized-replay
   importance weights ``w``;
 - every ``policy_delay``-th update ("if delay end"): the actor on
-  ``mean(-Q1(s, pi(s))) + w_I sum(I ||a^H - pi(s)||^2)`` (Eq. 15, with the squared error summed
-  over the labelled samples as in the Hug-RL code; ``human_guidance=False`` drops the second
-  term: plain TD3, Eq. 11), then the soft target update of Eq. 12 for actor and critics. The
-  labels ``a^H`` are the human's actions where it intervened; a batch may also label the steps
-  just before a takeover with the action the human took over with (``label``, ``labelled``).
+  ``mean(-Q1(s, pi(s))) + w_I sum(I ||a - pi(s)||^2)`` (Eq. 15, with the squared error summed
+  over the intervention samples as in the Hug-RL code; ``human_guidance=False`` drops the second
+  term: plain TD3, Eq. 11), then the soft target
+  update of Eq. 12 for actor and critics.
 
 Reward shaping (Eq. 16) happens where transitions are stored, not here: ``reward`` is used as is.
 """
@@ -71,19 +70,8 @@ class TD3Config:
             raise ValueError("policy_noise, noise_clip and w_intervention must be non-negative")
 
 
-BATCH_KEYS = (
-    "state",
-    "action",
-    "reward",
-    "next_state",
-    "done",
-    "is_intervention",
-    "label",
-    "labelled",
-    "weight",
-)
-"""What :meth:`TD3Learner.update` reads from a batch (``label``, ``labelled`` and ``weight``
-are optional)."""
+BATCH_KEYS = ("state", "action", "reward", "next_state", "done", "is_intervention", "weight")
+"""What :meth:`TD3Learner.update` reads from a batch (``weight`` is optional)."""
 
 
 def per_sample(batch: dict[str, torch.Tensor], key: str, size: int) -> torch.Tensor:
@@ -131,9 +119,7 @@ class TD3Learner:
         ``batch`` (tensors or numpy arrays; other keys are ignored): ``state``/``next_state``
         (B, *state_shape) policy states, ``action`` (B, A) as executed, ``reward``
         (B,) already shaped, ``done`` (B,) terminal (not time-limit) flags, ``is_intervention``
-        (B,), optional ``label`` (B, A) and ``labelled`` (B,) - the supervised term's targets
-        and where they exist (default: ``action`` where ``is_intervention``), optional
-        ``weight`` (B,) importance-sampling weights.
+        (B,), optional ``weight`` (B,) importance-sampling weights.
 
         Returns ``critic_loss`` (both critics' weighted squared TD errors, summed: their
         parameters are disjoint, so this is each critic minimising its own Eq. 14), ``q1_mean``,
@@ -149,11 +135,7 @@ class TD3Learner:
         next_inputs = self.actor.prepare(batch["next_state"])
         action = batch["action"].float().reshape(size, -1)
         reward, done = per_sample(batch, "reward", size), per_sample(batch, "done", size)
-        if "label" in batch:  # the guide's labels, where they differ from what was executed
-            label = batch["label"].float().reshape(size, -1)
-            labelled = per_sample(batch, "labelled", size)
-        else:
-            label, labelled = action, per_sample(batch, "is_intervention", size)
+        is_intervention = per_sample(batch, "is_intervention", size)
         weight = per_sample(batch, "weight", size) if "weight" in batch else torch.ones_like(reward)
 
         target = self.critic_target_value(next_inputs, reward, done)
@@ -175,7 +157,7 @@ class TD3Learner:
         }
         if self.updates % self.config.policy_delay == 0:
             if self.updates > self.config.actor_warmup:
-                actor_loss = self.actor_loss_prepared(inputs, label, labelled)
+                actor_loss = self.actor_loss_prepared(inputs, action, is_intervention)
                 self.actor_optimizer.zero_grad(set_to_none=True)
                 actor_loss.backward(inputs=list(self.actor.parameters()))
                 self.actor_optimizer.step()

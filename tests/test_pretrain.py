@@ -49,22 +49,6 @@ def test_transitions_split_by_episode_and_shape_the_reward_at_onset_only(demos):
     np.testing.assert_allclose(shaped - transitions.reward, [0, -1, 0, 0, -1, -1])
 
 
-def test_the_steps_before_a_takeover_are_labelled_with_the_guides_first_action(demos):
-    """``guide_labels(lead)``: intervened steps keep their action; up to ``lead`` agent steps
-    before each takeover get the takeover's first action, never across an episode's start or
-    into the guide's previous takeover."""
-    transitions = load_transitions(demos).select(np.arange(9))
-    transitions.action = np.arange(9, dtype=np.float32)[:, None] / 10
-    transitions.is_intervention = np.array([0, 0, 0, 1, 1, 0, 1, 0, 1], bool)
-    transitions.episode_index = np.array([0, 0, 0, 0, 0, 0, 0, 1, 1])
-    label, labelled = transitions.guide_labels(lead=2)
-    np.testing.assert_array_equal(labelled, [0, 1, 1, 1, 1, 1, 1, 1, 1])
-    np.testing.assert_allclose(label[:, 0], [0.0, 0.3, 0.3, 0.3, 0.4, 0.6, 0.6, 0.8, 0.8])
-    label, labelled = transitions.guide_labels(lead=0)
-    np.testing.assert_array_equal(labelled, transitions.is_intervention)
-    np.testing.assert_array_equal(label, transitions.action)
-
-
 def test_a_tiny_real_bc_run_fits_the_demonstrations_and_saves_a_loadable_policy(demos, tmp_path):
     out = tmp_path / "bc"
     config = PretrainConfig(

@@ -181,26 +181,3 @@ def test_clear_errors():
         buf.update_priorities(np.array([1]), np.array([1.0]))
     with pytest.raises(ValueError, match="finite"):
         buf.update_priorities(np.array([0]), np.array([np.nan]))
-
-
-def test_labels_default_to_the_guides_actions_and_labelled_steps_get_the_human_priority():
-    buf = buffer(200, human_bonus=1.0)
-    guided = transitions(100, intervention=True)
-    guided["action"] = np.full((100, 1), 0.5, np.float32)
-    buf.add_batch(**guided)
-    lead = transitions(100, start=100)  # agent steps whose label is a takeover's first action
-    buf.add_batch(**lead, label=np.full((100, 1), -0.7, np.float32), labelled=np.ones(100, bool))
-    buf.update_priorities(np.arange(200), np.full(200, 0.5))
-    sample = buf.sample(2000)
-    is_lead = sample["reward"] >= 100
-    np.testing.assert_allclose(sample["label"][~is_lead], 0.5)
-    np.testing.assert_allclose(sample["label"][is_lead], -0.7)
-    np.testing.assert_allclose(sample["action"][is_lead], 0.0)  # the critic's executed action
-    assert sample["labelled"].all() and not sample["is_intervention"][is_lead].any()
-
-    unlabelled = buffer(200, human_bonus=1.0)
-    unlabelled.add_batch(**transitions(100, intervention=True))
-    unlabelled.add_batch(**transitions(100, start=100))
-    unlabelled.update_priorities(np.arange(200), np.full(200, 0.5))
-    assert unlabelled.sample(20_000)["labelled"].mean() > 0.6  # labelled = the intervened
-    assert 0.45 < (buf.sample(20_000)["reward"] >= 100).mean() < 0.55  # equal priorities

@@ -57,22 +57,6 @@ def test_interventions_add_the_supervised_term_of_eq_15():
     )
 
 
-def test_a_batchs_labels_replace_the_executed_action_in_the_supervised_term():
-    """With ``label`` / ``labelled`` in the batch the actor imitates those (the steps before a
-    takeover carry the guide's correction) while the critic learns from the executed action."""
-    batch = make_batch(interventions=0.0)
-    batch["label"] = -batch["action"]
-    batch["labelled"] = torch.arange(16) < 4
-    learner = make_learner(policy_delay=1)
-    twin = make_learner(policy_delay=1, actor_warmup=1)  # the same critic step, no actor step
-    loss = learner.update(batch)["actor_loss"]
-    twin.update(batch)
-    expected = twin.actor_loss(batch["state"], batch["label"], batch["labelled"])
-    assert loss == pytest.approx(expected.item(), rel=1e-5)
-    executed = twin.actor_loss(batch["state"], batch["action"], batch["is_intervention"])
-    assert expected > executed  # the labels add a supervised term the executed data has not
-
-
 def test_the_supervised_term_is_summed_so_it_does_not_shrink_with_the_batch():
     """Hug-RL's reduction: one guided sample weighs the same in a batch of 16 as in one of 64."""
     learner = make_learner()
