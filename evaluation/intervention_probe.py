@@ -4,6 +4,13 @@
         --checkpoints='[outputs/study-demo/overtake/tebc,outputs/study-demo/overtake/pta-rlhg-s0]' \
         --episodes=40 --out=outputs/eval/intervention-probe.json
 
+    python -m evaluation.intervention_probe --run=outputs/study-demo/overtake/pta-rlhg-s0 \
+        --episodes=120 --out=outputs/eval/probe-curve.json
+
+``--run`` probes a fine-tuning run over its course: the actor it started from (``--init``) and
+the one kept at each checkpoint (``snapshots/episode-NNNN``), and draws the curve beside
+``--out`` (``.png``).
+
 A fine-tuning run counts its interventions on a new episode each time (reset seed
 ``1000 * (seed + 1) + k``), so a window's mean mixes the policy's progress with how hard those
 episodes were. The probe drives every checkpoint through one fixed set of episodes (unseen reset
@@ -21,13 +28,18 @@ from pathlib import Path
 
 import draccus
 import gymnasium as gym
+import matplotlib
 import numpy as np
 import torch
 from tqdm import tqdm
 
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
 from guides import SurrogateConfig, SurrogateHuman
 from pipeline.agent import PolicyAgent
 from pipeline.cli import one_line_errors
+from pipeline.finetune import SNAPSHOTS
 from pipeline.protocol import checkpoint_folder, evaluation_seeds
 from pipeline.rollout import run_episode
 from policies.checkpoint import load_policy
@@ -42,6 +54,9 @@ PROBE_SEED = 90
 class ProbeConfig:
     checkpoints: list[str] = field(default_factory=list)
     """Run folders, checkpoint folders or Hub ids; all of one scenario."""
+    run: str | None = None
+    """A fine-tuning run folder: probe its initial actor and every snapshot, in episode order
+    (instead of ``checkpoints``)."""
     episodes: int = 40
     """Episodes per checkpoint (the same reset seeds for each)."""
     exploration_noise: float = TD3Config.exploration_noise
@@ -56,13 +71,34 @@ class ProbeConfig:
     """JSON file for the results (default - print only)."""
 
 
+def run_checkpoints(run: Path) -> list[tuple[int, str]]:
+    """(episode, checkpoint) of a fine-tuning run: its initial actor at 0 if it had one, then
+    each snapshot."""
+    settings = run / "config.json"
+    if not settings.exists():
+        raise FileNotFoundError(f"{run} is not a fine-tuning run (no config.json)")
+    init = json.loads(settings.read_text()).get("init")
+    points = [(0, init)] if init else []
+    for folder in sorted((run / SNAPSHOTS).glob("episode-[0-9][0-9][0-9][0-9]")):
+        points.append((int(folder.name.split("-")[1]), str(folder)))
+    if len(points) < 2:
+        raise FileNotFoundError(
+            f"{run} has no snapshots to probe (runs keep them with --snapshots=true, the default)"
+        )
+    return points
+
+
 def probe(config: ProbeConfig) -> list[dict]:
-    if not config.checkpoints:
-        raise ValueError("give --checkpoints='[path, ...]'")
+    if config.run:
+        points = run_checkpoints(Path(config.run))
+    elif config.checkpoints:
+        points = [(None, path) for path in config.checkpoints]
+    else:
+        raise ValueError("give --checkpoints='[path, ...]' or --run=<fine-tuning run folder>")
     torch.set_num_threads(config.threads)
     seeds = evaluation_seeds(PROBE_SEED, config.episodes)
     results = []
-    for path in config.checkpoints:
+    for episode, path in points:
         actor = load_policy(checkpoint_folder(path)).eval()
         scenario = actor.config.scenario
         env = gym.make(ENV_IDS[scenario], density=config.density)
@@ -82,6 +118,7 @@ def probe(config: ProbeConfig) -> list[dict]:
         results.append(
             {
                 "checkpoint": str(path),
+                "run_episode": episode,
                 "scenario": scenario,
                 "guide": "surrogate (a scripted stand-in, not a person)",
                 "episodes": config.episodes,
@@ -97,7 +134,23 @@ def probe(config: ProbeConfig) -> list[dict]:
         out.parent.mkdir(parents=True, exist_ok=True)
         payload = {"config": asdict(config), "seeds": [seeds[0], seeds[-1]], "results": results}
         out.write_text(json.dumps(payload, indent=2) + "\n")
+        if config.run:
+            plot_curve(results, out.with_suffix(".png"), config.run)
     return results
+
+
+def plot_curve(results: list[dict], path: Path, title: str) -> None:
+    """Interventions per probe episode against the run's episode (the paper's Fig. 7 axis)."""
+    episodes = [r["run_episode"] for r in results]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(episodes, [r["interventions_per_episode"] for r in results], marker="o")
+    ax.set_xlabel("fine-tuning episode")
+    ax.set_ylabel("takeovers per probe episode")
+    ax.set_ylim(bottom=0)
+    ax.set_title(f"{Path(title).name}: surrogate takeovers, {results[0]['episodes']} episodes")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 @one_line_errors
@@ -105,9 +158,10 @@ def main() -> None:
     config = draccus.parse(config_class=ProbeConfig)
     for r in probe(config):
         reasons = ", ".join(f"{k} {v}" for k, v in r["reasons"].items()) or "none"
+        at = f"episode {r['run_episode']} " if r["run_episode"] is not None else ""
         print(
-            f"{r['checkpoint']}: {r['interventions_per_episode']:.2f} interventions per episode "
-            f"({reasons}), {r['intervened_fraction']:.0%} of steps guided, guided success "
+            f"{at}{r['checkpoint']}: {r['interventions_per_episode']:.2f} interventions per "
+            f"episode ({reasons}), {r['intervened_fraction']:.0%} of steps guided, guided success "
             f"{r['guided_success_rate']:.0%} over {r['episodes']} episodes (guide: {r['guide']})"
         )
 

@@ -61,6 +61,8 @@ from scenarios import ENV_IDS
 from scenarios.config import RewardConfig
 
 CHECKPOINT = "pretrained_model"
+SNAPSHOTS = "snapshots"
+"""Subfolder of a run that keeps the actor of every checkpoint, ``episode-NNNN`` each."""
 FINETUNE_ACTOR_LR = 2e-5
 """Actor learning rate fine-tuning a pretrained actor. Table I gives 2e-6; with Adam that moves
 the actor about as far in 300 episodes as 50 behaviour-cloning steps: too little for it to
@@ -151,6 +153,9 @@ class FinetuneConfig:
     TD3; more trains the networks harder on the same episodes)."""
     checkpoint_every: int = 25
     """Episodes between checkpoints (one is always written at the end)."""
+    snapshots: bool = True
+    """Keep the actor of every checkpoint in ``out/snapshots/episode-NNNN`` (weights only, for
+    the intervention probe's curve over the run)."""
     resume: bool = False
     """Continue the run in ``out`` from its last checkpoint, replay rebuilt from the dataset."""
     buffer_size: int = 38_400
@@ -285,7 +290,7 @@ def finetune(config: FinetuneConfig) -> dict:
     timing = {"drive_s": 0.0, "learn_s": 0.0}
     with Session(config, method, run_id) as session:
         progress = OnlineLoop(config, method, session, learner, buffer, rng, timing).run(start)
-    _save(out, learner, progress, rng)
+    _save(out, learner, progress, rng, config.snapshots)
     result = _summarize(out, config, timing, session.guide)
     (out / "run.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
@@ -479,7 +484,7 @@ class OnlineLoop:
         self.recent = (self.recent + [summary.success])[-20:]
         bar.set_postfix(success=f"{np.mean(self.recent):.0%}", guided=guide is not None)
         if (episode + 1) % config.checkpoint_every == 0:
-            _save(Path(config.out), learner, progress, self.rng)
+            _save(Path(config.out), learner, progress, self.rng, config.snapshots)
         return progress
 
 
@@ -571,8 +576,9 @@ def _append_row(path: Path, row: dict) -> None:
         writer.writerow({k: row.get(k, "") for k in ROW_COLUMNS})
 
 
-def _save(out: Path, learner: TD3Learner, progress: Progress, rng) -> None:
-    """Write the checkpoint beside the old one, then swap, so a kill leaves one whole."""
+def _save(out: Path, learner: TD3Learner, progress: Progress, rng, snapshot: bool) -> None:
+    """Write the checkpoint beside the old one, then swap, so a kill leaves one whole; with
+    ``snapshot`` keep its actor under ``snapshots/`` too."""
     staging, final, old = out / f"{CHECKPOINT}.tmp", out / CHECKPOINT, out / f"{CHECKPOINT}.old"
     shutil.rmtree(staging, ignore_errors=True)
     state = {
@@ -589,6 +595,13 @@ def _save(out: Path, learner: TD3Learner, progress: Progress, rng) -> None:
         kill_point("checkpoint_swap")
     staging.rename(final)
     shutil.rmtree(old, ignore_errors=True)
+    if snapshot:
+        kept = out / SNAPSHOTS / f"episode-{progress.episodes:04d}"
+        partial = kept.with_name(kept.name + ".tmp")
+        shutil.rmtree(partial, ignore_errors=True)
+        save_pretrained(learner.actor, partial)
+        shutil.rmtree(kept, ignore_errors=True)
+        partial.rename(kept)
 
 
 def _resume(config, learner, buffer, penalty, run_id, rng) -> Progress:

@@ -9,8 +9,11 @@ import sys
 import time
 
 import pytest
+import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from safetensors.torch import load_file
 
+from evaluation.intervention_probe import ProbeConfig, probe
 from pipeline.finetune import METHODS, FinetuneConfig, finetune
 from pipeline.pretrain import PretrainConfig, pretrain
 from pipeline.record import RecordConfig, record
@@ -256,3 +259,37 @@ def test_a_run_pointed_at_its_demonstrations_is_refused_unless_asked(setup, tmp_
     assert dataset_episodes(copy) == 2 and not (tmp_path / "refused").exists()
     finetune(FinetuneConfig(out=str(tmp_path / "asked"), append_to_demos=True, **options, **SMALL))
     assert dataset_episodes(copy) == 3
+
+
+def test_each_checkpoint_keeps_its_actor_and_the_probe_draws_the_run(setup, tmp_path):
+    _, demos, inits = setup
+    out = tmp_path / "run"
+    finetune(
+        FinetuneConfig(
+            method="pta-rlhg",
+            init=inits["pta"],
+            dataset=str(tmp_path / "online"),
+            demonstrations=str(demos),
+            out=str(out),
+            episodes=3,
+            unguided_episodes=1,
+            checkpoint_every=1,
+            actor_warmup=0,
+            **SMALL,
+        )
+    )
+    kept = sorted(p.name for p in (out / "snapshots").iterdir())
+    assert kept == ["episode-0001", "episode-0002", "episode-0003"]
+    weights = {name: load_file(out / "snapshots" / name / "model.safetensors") for name in kept}
+    final = load_file(out / "pretrained_model" / "model.safetensors")
+    assert all(torch.equal(final[k], weights["episode-0003"][k]) for k in final)
+    assert any(not torch.equal(weights["episode-0001"][k], final[k]) for k in final), (
+        "the actor learned between the first and the last checkpoint"
+    )
+    assert not (out / "snapshots" / "episode-0003" / "training_state.pt").exists()
+
+    curve = tmp_path / "curve.json"
+    results = probe(ProbeConfig(run=str(out), episodes=1, out=str(curve)))
+    assert [r["run_episode"] for r in results] == [0, 1, 2, 3]
+    assert results[0]["checkpoint"] == inits["pta"]
+    assert curve.with_suffix(".png").stat().st_size > 0

@@ -118,12 +118,11 @@ def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
     for scenario in both:
         assert "--policy=objects" in commands[f"{scenario}/tebc"]
         assert "--observation=objects" in commands[f"{scenario}/pta-rlhg-s0"]
-        assert "--episodes=100" in commands[f"{scenario}/record"]
-    profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=["left_turn"], demos=5))
-    assert (
-        "--episodes=5"
-        in {t.name: t.command for t in plan(profile, root, datasets)}["left_turn/record"]
-    )
+    assert "--episodes=20" in commands["overtake/record"]
+    assert "--episodes=100" in commands["left_turn/record"]
+    profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=both, demos=5))
+    commands = {t.name: t.command for t in plan(profile, root, datasets)}
+    assert all("--episodes=5" in commands[f"{s}/record"] for s in both)
     profile, root, datasets = resolve(StudyConfig(profile="quick"))
     pixels = {t.name: t.command for t in plan(profile, root, datasets)}
     assert "--policy=pta" in pixels["overtake/tebc"]
