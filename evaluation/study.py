@@ -45,7 +45,7 @@ BC_POLICIES = {"bc": "cnn", "tebc": "pta"}
 @dataclass(frozen=True)
 class Profile:
     demos: int
-    """Demonstration episodes recorded per scenario (unless ``scenario_demos`` names it)."""
+    """Demonstration episodes recorded per scenario."""
     bc_steps: int
     """Behaviour-cloning gradient steps (batch 128)."""
     episodes: int
@@ -71,11 +71,6 @@ class Profile:
     object_scenarios: tuple[str, ...] = ()
     """Scenarios whose policies read the object-level state: TEBC and every RL method on the
     object-level actor (``--policy=objects``, ``--observation=objects``) instead of the frames."""
-    scenario_demos: tuple[tuple[str, int], ...] = ()
-    """(scenario, episodes) pairs that replace ``demos`` for those scenarios."""
-
-    def demo_episodes(self, scenario: str) -> int:
-        return dict(self.scenario_demos).get(scenario, self.demos)
 
     def observation(self, scenario: str) -> str:
         return "objects" if scenario in self.object_scenarios else "frames"
@@ -98,15 +93,12 @@ PROFILES = {
     "demo": Profile(demos=100, bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
                     baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5,
-                    object_scenarios=("overtake", "left_turn"),
-                    scenario_demos=(("overtake", 20),)),
+                    object_scenarios=("overtake", "left_turn")),
 }  # fmt: skip
 """``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
 end-to-end pipeline on Overtake (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn)
-with the object-level actor, varied training traffic and 20 demonstrations on overtaking (100 on
-the left turn): from the weaker clone of fewer demonstrations the guide's corrections have
-something to fix (docs/experiments.md, "overtaking on object tokens", "the left turn on object
-tokens", "varied training traffic", "overtaking from 20 demonstrations")."""
+with the object-level actor, 100 demonstrations and varied training traffic (docs/experiments.md,
+"overtaking on object tokens", "the left turn on object tokens", "varied training traffic")."""
 
 
 @dataclass
@@ -182,8 +174,6 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
         "extra_blind_spots": config.extra_blind_spots,
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
-    if config.demos is not None:
-        given["scenario_demos"] = ()  # --demos counts for every scenario
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
     unknown = set(profile.methods) - set(METHODS)
     if unknown:
@@ -244,7 +234,7 @@ def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> T
         "pipeline.record",
         f"--scenario={scenario}",
         "--guide=surrogate",
-        f"--episodes={profile.demo_episodes(scenario)}",
+        f"--episodes={profile.demos}",
         f"--dataset={demos}",
         "--seed=0",
         *profile.traffic_options(scenario, "record"),

@@ -118,8 +118,7 @@ def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
     for scenario in both:
         assert "--policy=objects" in commands[f"{scenario}/tebc"]
         assert "--observation=objects" in commands[f"{scenario}/pta-rlhg-s0"]
-    assert "--episodes=20" in commands["overtake/record"]
-    assert "--episodes=100" in commands["left_turn/record"]
+        assert "--episodes=100" in commands[f"{scenario}/record"]
     profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=both, demos=5))
     commands = {t.name: t.command for t in plan(profile, root, datasets)}
     assert all("--episodes=5" in commands[f"{s}/record"] for s in both)
