@@ -91,6 +91,8 @@ class Run:
     final_window: int = 0
     tests: list[dict] = field(default_factory=list)
     """metrics.json contents of every evaluation of this run."""
+    probe: list[dict] = field(default_factory=list)
+    """The intervention probe over the run (``probe/curve.json``): one result per snapshot."""
 
 
 def discover(root: Path) -> list[Run]:
@@ -101,6 +103,7 @@ def discover(root: Path) -> list[Run]:
             continue
         with (path.parent / "episodes.csv").open() as f:
             rows = list(csv.DictReader(f))
+        curve = path.parent / "probe" / "curve.json"
         runs[path.parent.resolve()] = Run(
             path.parent,
             info["scenario"],
@@ -110,6 +113,7 @@ def discover(root: Path) -> list[Run]:
             bool(info.get("surrogate", False)),
             rows,
             int(info.get("final_window", 0)),
+            probe=json.loads(curve.read_text())["results"] if curve.exists() else [],
         )
     for path in sorted(root.rglob("train_log.csv")):
         folder = path.parent
@@ -346,7 +350,7 @@ def _intervention_curve(scenario, by_method, out: Path, config: ReportConfig) ->
         x = np.arange(len(mean))
         ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
         ax.fill_between(x, mean - std, mean + std, alpha=0.2)
-    return [
+    names = [
         _finish(
             fig,
             ax,
@@ -356,6 +360,34 @@ def _intervention_curve(scenario, by_method, out: Path, config: ReportConfig) ->
             title=f"{scenario}: intervention frequency (guided episodes)",
         )
     ]
+    probed = [m for m in guided if all(r.probe for r in by_method[m])]
+    if probed:
+        names.append(_probe_curve(scenario, by_method, probed, out))
+    return names
+
+
+def _probe_curve(scenario, by_method, methods: list[str], out: Path) -> str:
+    """Fig. 7 without the episode noise: the probe's takeovers per episode at each snapshot
+    (the same fixed episodes for all), mean and seed band per method."""
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for method in methods:
+        curves = [[r["interventions_per_episode"] for r in run.probe] for run in by_method[method]]
+        length = min(len(c) for c in curves)
+        values = np.array([c[:length] for c in curves])
+        x = [r["run_episode"] for r in by_method[method][0].probe[:length]]
+        mean, std = values.mean(axis=0), values.std(axis=0)
+        ax.plot(x, mean, marker="o", label=METHOD_NAMES.get(method, method))
+        ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+    episodes = by_method[methods[0]][0].probe[0]["episodes"]
+    ax.set_ylim(bottom=0)
+    return _finish(
+        fig,
+        ax,
+        out / f"{scenario}-interventions-probe.png",
+        xlabel="fine-tuning episode (snapshot)",
+        ylabel="takeovers per probe episode",
+        title=f"{scenario}: surrogate takeovers on {episodes} fixed episodes",
+    )
 
 
 def _smoothness_histogram(scenario, tested: list[Run], out: Path) -> str:

@@ -71,6 +71,9 @@ class Profile:
     object_scenarios: tuple[str, ...] = ()
     """Scenarios whose policies read the object-level state: TEBC and every RL method on the
     object-level actor (``--policy=objects``, ``--observation=objects``) instead of the frames."""
+    probe_episodes: int = 40
+    """Episodes of the intervention probe driven by each guided run's initial actor and
+    snapshots, for Fig. 7's curve (0 - no probe)."""
 
     def observation(self, scenario: str) -> str:
         return "objects" if scenario in self.object_scenarios else "frames"
@@ -93,7 +96,7 @@ PROFILES = {
     "demo": Profile(demos=100, bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
                     baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5,
-                    object_scenarios=("overtake", "left_turn")),
+                    object_scenarios=("overtake", "left_turn"), probe_episodes=120),
 }  # fmt: skip
 """``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
 end-to-end pipeline on Overtake (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn)
@@ -127,6 +130,9 @@ class StudyConfig:
     """Test episodes per evaluation seed (default - the profile's)."""
     test_seeds: int | None = None
     """Evaluation seeds (default - the profile's)."""
+    probe_episodes: int | None = None
+    """Intervention-probe episodes per snapshot of each guided run (default - the profile's;
+    0 - none)."""
     extra_blind_spots: list[str] | None = None
     """Blind-spot modes tested besides the protocol's (default: the profile's; ``[]``: none)."""
     cpus: int | None = None
@@ -171,6 +177,7 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
         "bc_steps": config.bc_steps,
         "test_episodes": config.test_episodes,
         "test_seeds": config.test_seeds,
+        "probe_episodes": config.probe_episodes,
         "extra_blind_spots": config.extra_blind_spots,
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
@@ -221,6 +228,8 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
                 trial = _rl_trial(profile, scenario, method, seed, root, datasets, device)
                 trials.append(trial)
                 tested.append((trial.name, trial.folder))
+                if METHODS[method].guidance and profile.probe_episodes > 0:
+                    trials.append(_probe_trial(profile, trial))
         trials += [
             trial
             for name, folder in tested
@@ -284,6 +293,19 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
         needs.append(f"{scenario}/{PRETRAINED_BY[method]}")
     name = f"{scenario}/{method}-s{seed}"
     return Trial(name, folder, command, needs, resumable=True)
+
+
+def _probe_trial(profile: Profile, run: Trial) -> Trial:
+    """The intervention probe over a guided run: its start and each snapshot, fixed episodes."""
+    folder = run.folder / "probe"
+    command = PYTHON + [
+        "evaluation.intervention_probe",
+        f"--run={run.folder}",
+        f"--episodes={profile.probe_episodes}",
+        f"--out={folder / 'curve.json'}",
+        "--threads=1",
+    ]
+    return Trial(f"{run.name}/probe", folder, command, needs=[run.name])
 
 
 def _test_trials(profile: Profile, name: str, folder: Path, device: str) -> list[Trial]:

@@ -18,6 +18,7 @@ TINY = dict(
     bc_steps=20,
     test_episodes=2,
     test_seeds=1,
+    probe_episodes=2,
     extra_blind_spots=["none"],
     cpus=2,
     report=False,
@@ -37,6 +38,7 @@ def test_the_sweep_runs_its_trials_on_ray_and_skips_them_when_rerun(tiny_study):
     names = {"overtake/record", "overtake/tebc", "overtake/pta-rlhg-s0"}
     names |= {"overtake/tebc/test", "overtake/pta-rlhg-s0/test"}
     names |= {"overtake/tebc/test-none", "overtake/pta-rlhg-s0/test-none"}
+    names |= {"overtake/pta-rlhg-s0/probe"}
     assert set(first["ran"]) == names and not first["failed"]
     trials = plan(*resolve(config))
     marks = {t.name: (t.folder / "trial.json").stat().st_mtime_ns for t in trials}
@@ -50,6 +52,9 @@ def test_the_sweep_runs_its_trials_on_ray_and_skips_them_when_rerun(tiny_study):
     assert third["ran"] == [test.name]
     run = json.loads((trials[2].folder / "run.json").read_text())
     assert run["episodes"] == 3 and run["surrogate"]
+    probe = next(t for t in trials if t.name == "overtake/pta-rlhg-s0/probe")
+    curve = json.loads((probe.folder / "curve.json").read_text())["results"]
+    assert [r["run_episode"] for r in curve] == [0, 3], "the start, then the last snapshot"
 
 
 def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study, tmp_path):
@@ -67,7 +72,8 @@ def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study,
     assert "profile: **quick**" in text
     protocol, stress = text.index("### Blind spot: road_users"), text.index("### Blind spot: none")
     assert protocol < stress, "the protocol's table comes first"
-    for name in ("training-return", "training-distance", "final-episodes", "interventions"):
+    figures = ("training-return", "training-distance", "final-episodes", "interventions")
+    for name in (*figures, "interventions-probe"):
         figure = tmp_path / "report" / f"overtake-{name}.png"
         assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"({figure.name})" in text
