@@ -380,6 +380,10 @@ def _probe_curve(scenario, by_method, methods: list[str], out: Path) -> str:
         ax.fill_between(x, mean - std, mean + std, alpha=0.2)
     episodes = by_method[methods[0]][0].probe[0]["episodes"]
     ax.set_ylim(bottom=0)
+    tail = _unguided_from([run for m in methods for run in by_method[m]])
+    if tail is not None:
+        ax.axvline(tail, color="grey", linestyle="--", linewidth=1)
+        ax.text(tail, ax.get_ylim()[1], " guidance off", va="top", fontsize=7)
     return _finish(
         fig,
         ax,
