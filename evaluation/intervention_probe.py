@@ -43,6 +43,7 @@ from pipeline.finetune import SNAPSHOTS
 from pipeline.protocol import checkpoint_folder, evaluation_seeds
 from pipeline.rollout import run_episode
 from policies.checkpoint import load_policy
+from policies.device import resolve_device
 from policies.td3 import TD3Config
 from scenarios import ENV_IDS
 
@@ -55,7 +56,7 @@ class ProbeConfig:
     checkpoints: list[str] = field(default_factory=list)
     """Run folders, checkpoint folders or Hub ids; all of one scenario."""
     run: str | None = None
-    """A fine-tuning run folder: probe its initial actor and every snapshot, in episode order
+    """A fine-tuning run folder whose initial actor and snapshots are probed, in episode order
     (instead of ``checkpoints``)."""
     episodes: int = 40
     """Episodes per checkpoint (the same reset seeds for each)."""
@@ -67,6 +68,8 @@ class ProbeConfig:
     """The surrogate's intervention rule (fine-tuning's default)."""
     threads: int = 1
     """torch CPU threads."""
+    device: str = "auto"
+    """Where the actor runs - auto (CUDA when available), cpu or cuda."""
     out: str | None = None
     """JSON file for the results (default - print only)."""
 
@@ -96,10 +99,11 @@ def probe(config: ProbeConfig) -> list[dict]:
     else:
         raise ValueError("give --checkpoints='[path, ...]' or --run=<fine-tuning run folder>")
     torch.set_num_threads(config.threads)
+    device = resolve_device(config.device)
     seeds = evaluation_seeds(PROBE_SEED, config.episodes)
     results = []
     for episode, path in points:
-        actor = load_policy(checkpoint_folder(path)).eval()
+        actor = load_policy(checkpoint_folder(path), device=device).eval()
         scenario = actor.config.scenario
         env = gym.make(ENV_IDS[scenario], density=config.density)
         guide = SurrogateHuman(scenario, config.surrogate)

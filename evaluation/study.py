@@ -229,7 +229,7 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
                 trials.append(trial)
                 tested.append((trial.name, trial.folder))
                 if METHODS[method].guidance and profile.probe_episodes > 0:
-                    trials.append(_probe_trial(profile, trial))
+                    trials.append(_probe_trial(profile, trial, device))
         trials += [
             trial
             for name, folder in tested
@@ -295,7 +295,7 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
     return Trial(name, folder, command, needs, resumable=True)
 
 
-def _probe_trial(profile: Profile, run: Trial) -> Trial:
+def _probe_trial(profile: Profile, run: Trial, device: str) -> Trial:
     """The intervention probe over a guided run: its start and each snapshot, fixed episodes."""
     folder = run.folder / "probe"
     command = PYTHON + [
@@ -304,6 +304,7 @@ def _probe_trial(profile: Profile, run: Trial) -> Trial:
         f"--episodes={profile.probe_episodes}",
         f"--out={folder / 'curve.json'}",
         "--threads=1",
+        f"--device={device}",
     ]
     return Trial(f"{run.name}/probe", folder, command, needs=[run.name])
 
