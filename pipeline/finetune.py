@@ -56,6 +56,7 @@ from policies.config import PolicyConfig
 from policies.cpu import keep_freed_memory
 from policies.device import resolve_device
 from policies.networks import make_actor, make_critic
+from policies.td3 import BATCH_KEYS as TD3_BATCH_KEYS
 from policies.td3 import TD3Config, TD3Learner
 from scenarios import ENV_IDS
 from scenarios.config import RewardConfig
@@ -239,8 +240,7 @@ def build_learner(config: FinetuneConfig, method: Method, device: torch.device) 
 
 
 def to_batch(sample: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    keys = ("state", "action", "reward", "next_state", "done", "is_intervention", "weight")
-    return {k: torch.from_numpy(np.ascontiguousarray(sample[k])) for k in keys}
+    return {k: torch.from_numpy(np.ascontiguousarray(sample[k])) for k in TD3_BATCH_KEYS}
 
 
 def add_to_buffer(buffer: ReplayBuffer, data: Transitions, penalty: float | None) -> None:

@@ -9,8 +9,7 @@ One :meth:`TD3Learner.update` is one pass of Algorithm 1's update lines on a sam
 - every ``policy_delay``-th update ("if delay end"): the actor on
   ``mean(-Q1(s, pi(s))) + w_I sum(I ||a - pi(s)||^2)`` (Eq. 15, with the squared error summed
   over the intervention samples as in the Hug-RL code; ``human_guidance=False`` drops the second
-  term: plain TD3, Eq. 11), then the soft target
-  update of Eq. 12 for actor and critics.
+  term: plain TD3, Eq. 11), then the soft target update of Eq. 12 for actor and critics.
 
 Reward shaping (Eq. 16) happens where transitions are stored, not here: ``reward`` is used as is.
 """
