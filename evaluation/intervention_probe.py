@@ -84,7 +84,7 @@ def run_checkpoints(run: Path) -> list[tuple[int, str]]:
     points = [(0, init)] if init else []
     for folder in sorted((run / SNAPSHOTS).glob("episode-[0-9][0-9][0-9][0-9]")):
         points.append((int(folder.name.split("-")[1]), str(folder)))
-    if len(points) < 2:
+    if not points:
         raise FileNotFoundError(
             f"{run} has no snapshots to probe (runs keep them with --snapshots=true, the default)"
         )
