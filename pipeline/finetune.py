@@ -173,10 +173,6 @@ class FinetuneConfig:
     density_low: float | None = None
     """Varied traffic - each episode draws its density uniformly in [density_low, density] from
     its seed; None, the default, keeps every episode at ``density``."""
-    blind_spot: str = "none"
-    """The camera's blind spot in these episodes - none, or a mode of the test protocol's
-    (road_users, empty, black): what the demonstrator and the policy see is then what the test
-    shows them, road users appearing late from the hidden region included."""
     reward: RewardConfig = field(default_factory=RewardConfig)
     """Reward constants of the online episodes (``--reward.wrong_destination=-10``, ...); the
     preloaded demonstrations keep the rewards they were recorded with."""
@@ -391,12 +387,7 @@ class Session:
     def __init__(self, config: FinetuneConfig, method: Method, run_id: str) -> None:
         self.config, self.run_id = config, run_id
         self.env = make_training_env(
-            config.scenario,
-            config.density,
-            config.rear_vacancy,
-            config.density_low,
-            config.reward,
-            config.blind_spot,
+            config.scenario, config.density, config.rear_vacancy, config.density_low, config.reward
         )
         self.base = self.env.unwrapped
         fps = self.base.config["policy_frequency"]

@@ -59,10 +59,6 @@ class RecordConfig:
     """Varied traffic - each episode draws its density uniformly in [density_low, density] from
     its seed (the scenario's ``density_low``); None, the default, keeps every episode at
     ``density``."""
-    blind_spot: str = "none"
-    """The camera's blind spot in these episodes - none, or a mode of the test protocol's
-    (road_users, empty, black): what the demonstrator and the policy see is then what the test
-    shows them, road users appearing late from the hidden region included."""
     gamepad_profile: str = "gamepad"
     """Axis mapping of the gamepad guide - gamepad or g29 (Logitech G29 wheel and pedals)."""
     realtime_factor: float = 1.0
@@ -80,11 +76,7 @@ def record(config: RecordConfig) -> dict:
     _check(config)
     guide = guide_of(config)
     env = make_training_env(
-        config.scenario,
-        config.density,
-        config.rear_vacancy,
-        config.density_low,
-        blind_spot=config.blind_spot,
+        config.scenario, config.density, config.rear_vacancy, config.density_low
     )
     base = env.unwrapped
     if config.duration is not None:

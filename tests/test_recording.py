@@ -57,34 +57,6 @@ def test_recorded_dataset_loads_with_every_feature_and_two_frame_stacks(tmp_path
     assert "surrogate" in card and "episodes: 2" in card
 
 
-def test_recording_under_the_test_blind_spot_stores_only_what_it_shows(tmp_path):
-    """The demonstrator's episode replayed without the blind spot shows more road users in some
-    frames than the dataset holds, and never fewer: the recorded objects are the hidden view."""
-    from pipeline.session import make_training_env
-
-    root = tmp_path / "left-turn-blind-spot"
-    record(
-        RecordConfig(
-            scenario="left_turn", episodes=1, seed=0, duration=10.0, blind_spot="road_users",
-            dataset=str(root),
-        )
-    )  # fmt: skip
-    dataset = load(root)
-    env = make_training_env("left_turn", 1.0)
-    observation, _ = env.reset(seed=0)
-    stored, shown = [], []
-    for index in range(len(dataset)):
-        item = dataset[index]
-        stored.append(int((item["observation.objects"][:, -1] >= 0).sum()))
-        shown.append(int((observation["objects"][:, -1] >= 0).sum()))
-        observation, *_ = env.step(np.atleast_1d(item["action"].numpy()).astype(np.float32))
-    env.close()
-    assert all(s <= v for s, v in zip(stored, shown, strict=True))
-    assert any(s < v for s, v in zip(stored, shown, strict=True)), (stored, shown)
-    with pytest.raises(ValueError, match="blind_spot must be none or one of"):
-        make_training_env("left_turn", 1.0, blind_spot="fog")
-
-
 def test_intervention_flags_and_policy_actions_round_trip_exactly(tmp_path):
     env = gym.make(scenarios.ENV_IDS["overtake"])
     guide = SurrogateHuman("overtake", SurrogateConfig(disagreement_steps=1))
