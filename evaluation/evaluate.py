@@ -54,16 +54,27 @@ class EvaluateConfig:
     """The camera's blind spot (paper V-A): road_users (the protocol's: road users in the region
     are not perceived, the road is), empty (nothing perceived there: the bare surface), black (a
     dead patch of the sensor) or none."""
-    out: str = "outputs/eval/overtake-pta-bc"
-    """Folder for episodes.csv and metrics.json."""
+    out: str | None = None
+    """Folder for episodes.csv and metrics.json (default - ``outputs/eval/<run folder name>``,
+    as ``make evaluate`` writes)."""
     videos: int = 0
     """Write videos of the first n failed and the first n successful episodes into out/videos/."""
     device: str = "auto"
     """auto|cpu|cuda; auto = CUDA when available."""
 
 
+def default_out(checkpoint: str) -> str:
+    """``outputs/eval/<name>``: the run folder's name (a checkpoint folder's parent, a Hub id's
+    repository name)."""
+    path = Path(str(checkpoint).rstrip("/"))
+    name = path.parent.name if path.name == "pretrained_model" else path.name
+    return str(Path("outputs/eval") / name)
+
+
 def evaluate(config: EvaluateConfig) -> dict:
     check_test_size(config.episodes, config.seeds)
+    if config.out is None:
+        config.out = default_out(config.checkpoint)
     blind_spot = protocol_blind_spot(config.blind_spot, config.density_low, config.density_high)
     if config.videos < 0:
         raise ValueError(f"--videos must be 0 or more, got {config.videos}")

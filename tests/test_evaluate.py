@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from evaluation.evaluate import EvaluateConfig, evaluate
+from evaluation.evaluate import EvaluateConfig, default_out, evaluate
 from pipeline.protocol import TEST_SEED_BASE
 from policies.checkpoint import CheckpointError, save_pretrained
 from policies.config import PolicyConfig
@@ -130,3 +130,9 @@ def test_an_unknown_device_is_refused_before_anything_runs(tmp_path):
             )
         )
     assert not (tmp_path / "e").exists()
+
+
+def test_results_go_under_the_run_folders_name_by_default():
+    assert default_out("outputs/study-demo/left_turn/tebc") == "outputs/eval/tebc"
+    assert default_out("outputs/left_turn/tebc/pretrained_model/") == "outputs/eval/tebc"
+    assert default_out("someone/left-turn-tebc") == "outputs/eval/left-turn-tebc"
