@@ -120,7 +120,7 @@ def pretrain(config: PretrainConfig) -> dict:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    fit = _fit(actor, train, val, config, out, desc=f"pretrain {config.policy} on {root.name}")
+    fit = fit_bc(actor, train, val, config, out, desc=f"pretrain {config.policy} on {root.name}")
     seconds = time.perf_counter() - start
     actor.eval()
     training_state = {
@@ -192,7 +192,7 @@ def explained_variance(mse: float, data: Transitions) -> float | None:
     return 1.0 - mse / variance if variance > 0 else None
 
 
-def _fit(actor, train: Transitions, val: Transitions, config: PretrainConfig, out, desc) -> dict:
+def fit_bc(actor, train: Transitions, val: Transitions, config: PretrainConfig, out, desc) -> dict:
     """Eq. 5 by Adam on batches (frames randomly shifted), validated every ``log_every`` steps;
     keeps the best validation weights if asked. Writes ``train_log.csv`` and TensorBoard curves."""
     device = next(actor.parameters()).device
