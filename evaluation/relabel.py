@@ -107,7 +107,7 @@ def relabel(config: RelabelConfig) -> list[dict]:
         )
     train_demos, val = split_episodes(demos, PretrainConfig.validation_fraction, config.seed)
     out = Path(config.out)
-    rows, labelled = _finished_rounds(out)
+    rows, labelled = _finished_rounds(out, config)
     if rows:
         actor = load_policy(out / _round_name(len(rows)) / CHECKPOINT, device=device)
     env = make_training_env(scenario, config.density, density_low=config.density_low)
@@ -175,10 +175,20 @@ def _round_name(number: int) -> str:
     return f"round-{number:02d}"
 
 
-def _finished_rounds(out: Path) -> tuple[list[dict], list[Transitions]]:
-    """The rows and labelled states of the rounds a previous run finished (checkpoint written)."""
+def _finished_rounds(out: Path, config: RelabelConfig) -> tuple[list[dict], list[Transitions]]:
+    """The rows and labelled states of the rounds a previous run finished (checkpoint written);
+    a ``ValueError`` if that run labelled otherwise or started from other data."""
     path = out / "rounds.json"
-    rows = json.loads(path.read_text())["rounds"] if path.exists() else []
+    if not path.exists():
+        return [], []
+    saved = json.loads(path.read_text())
+    for key in ("labels", "demonstrations", "init"):
+        if saved["config"][key] != getattr(config, key):
+            raise ValueError(
+                f"{out} holds rounds with --{key}={saved['config'][key]}, not "
+                f"{getattr(config, key)}: pass another --out to start afresh"
+            )
+    rows = saved["rounds"]
     done = []
     for row in rows:
         folder = out / _round_name(row["round"])

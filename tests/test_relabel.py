@@ -68,6 +68,8 @@ def test_takeover_labels_are_the_steps_the_surrogate_drove_and_a_run_resumes(clo
     assert (out / "round-01" / "labels.npz").read_bytes() == saved
     assert rows[1]["train_frames"] == first[0]["train_frames"] + rows[1]["labelled_frames"]
     assert len(json.loads((out / "rounds.json").read_text())["rounds"]) == 2
+    with pytest.raises(ValueError, match="holds rounds with --labels=takeovers"):
+        relabel(config(clone, out, labels="every_step", rounds=3))
 
 
 def test_unknown_labels_are_one_clear_error(clone, tmp_path):
