@@ -36,6 +36,7 @@ import torch
 from tqdm import tqdm
 
 from guides import SurrogateConfig
+from guides.base import GuideDecision
 from guides.surrogate import SurrogateHuman
 from pipeline.agent import PolicyAgent
 from pipeline.cli import one_line_errors
@@ -203,27 +204,43 @@ def _seed(number: int, k: int) -> int:
     return RELABEL_SEED_BASE + 1000 * number + k
 
 
+class _ExpertLabels:
+    """A guide that never takes over and keeps its expert's action at every step: the labels."""
+
+    kind, is_surrogate, realtime, realtime_factor, settings = "surrogate", True, False, 1.0, {}
+
+    def __init__(self, expert) -> None:
+        self.expert, self.labels = expert, []
+
+    def reset(self, episode: int) -> None:
+        self.expert.reset()
+
+    def notice(self, text: str) -> None:
+        pass
+
+    def frame(self, env) -> None:
+        pass
+
+    def review(self, summary) -> bool:
+        return True
+
+    def __call__(self, env, agent_action: np.ndarray | None) -> GuideDecision:
+        label = np.asarray(self.expert(env), np.float32).reshape(1)
+        self.labels.append(label)
+        return GuideDecision(False, label, None)
+
+
 def _shadowed(env, guide, actor, number, episodes, observation):
     """The clone drives alone; the surrogate's expert labels every state it visits."""
-    agent = PolicyAgent(actor)
-    states, labels, index = [], [], []
-    summaries = []
+    agent, shadow = PolicyAgent(actor), _ExpertLabels(guide.expert)
+    parts, summaries = [], []
     for k in tqdm(range(episodes), desc=f"round {number} - clone drives, expert labels"):
-        obs, info = env.reset(seed=_seed(number, k))
-        guide.expert.reset()
-        agent.reset()
-        summary, done = EpisodeSummary(episode=k, seed=_seed(number, k)), False
-        while not done:
-            action = agent(obs)
-            states.append(agent.last_state)
-            labels.append(np.asarray(guide.expert(env), np.float32).reshape(1))
-            index.append(number * 1000 + k)
-            obs, _, terminated, truncated, info = env.step(action)
-            done, summary.steps = terminated or truncated, summary.steps + 1
-        summary.success, summary.collision = bool(info["is_success"]), bool(info["collision"])
+        frames, summary = run_episode(env, shadow, k, _seed(number, k), agent=agent)
+        steps = transitions_from_frames(frames, number * 1000 + k, observation)
+        parts.append(steps)
         summaries.append(summary)
-    data = _labelled(np.stack(states), np.stack(labels), np.asarray(index))
-    return data, _outcome(summaries)
+    data = _concatenate(parts)
+    return _labelled(data.state, np.stack(shadow.labels), data.episode_index), _outcome(summaries)
 
 
 def _guided(env, guide, actor, number, episodes, observation):
