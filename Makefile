@@ -96,7 +96,7 @@ BLIND_SPOT ?= road_users
 VIDEOS ?= 0
 evaluate: install
 	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) --blind_spot=$(BLIND_SPOT) --videos=$(VIDEOS) --device=$(DEVICE) \
-		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/eval/$(notdir $(CHECKPOINT)))
+		$(if $(filter command line,$(origin OUT)),--out=$(OUT))
 
 ## Watch a dataset's episodes: an MP4 and a PNG per episode (docs/videos.md); EPISODE empty: all.
 ## make visualize DATASET=datasets/overtake-demos EPISODE=3 OUT=outputs/videos/overtake-demos
