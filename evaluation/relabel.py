@@ -214,17 +214,12 @@ def _seed(number: int, k: int) -> int:
 
 
 class _ExpertLabels(SurrogateHuman):
-    """The surrogate as a guide that never takes over and keeps its expert's action (without
-    the surrogate's noise) at every step: the labels."""
-
-    def __init__(self, scenario: str, config: SurrogateConfig) -> None:
-        super().__init__(scenario, config)
-        self.labels: list[np.ndarray] = []
+    """The surrogate as a guide that never takes over and labels every step with its expert's
+    action (without the surrogate's noise)."""
 
     def __call__(self, env, agent_action: np.ndarray | None) -> GuideDecision:
         label = np.asarray(self.expert(env), np.float32).reshape(1)
-        self.labels.append(label)
-        return GuideDecision(False, label, None)
+        return GuideDecision(False, label, None, label)
 
 
 def _shadowed(env, shadow, actor, number, episodes, observation):
@@ -237,7 +232,7 @@ def _shadowed(env, shadow, actor, number, episodes, observation):
         parts.append(steps)
         summaries.append(summary)
     data = _concatenate(parts)
-    return _labelled(data.state, np.stack(shadow.labels), data.episode_index), _outcome(summaries)
+    return _labelled(data.state, data.guide_action, data.episode_index), _outcome(summaries)
 
 
 def _guided(env, guide, actor, number, episodes, observation):
@@ -277,6 +272,8 @@ def _labelled(state: np.ndarray, action: np.ndarray, episode_index: np.ndarray) 
         bootstrap=np.ones(n, bool),
         is_intervention=np.ones(n, bool),
         policy_action=np.asarray(action, np.float32).reshape(n, -1),
+        guide_action=np.asarray(action, np.float32).reshape(n, -1),
+        is_labelled=np.ones(n, bool),
         episode_index=np.asarray(episode_index, np.int64),
     )
 

@@ -18,6 +18,10 @@ class GuideDecision:
     """The guide's action ``a_H``, shape (1,), in [-1, 1] (meaningful when ``takeover``)."""
     reason: str | None = None
     """Why the guide is in control (``demonstration``, ``danger``, ``disagreement``, ...)."""
+    label: np.ndarray | None = None
+    """What the guide would do at a step it leaves to the agent, shape (1,), when it says so
+    (the surrogate with ``label_every_step``: its expert's action); None - no label. A step the
+    guide drives is labelled by ``action`` itself."""
 
 
 class SessionEnded(KeyboardInterrupt):

@@ -67,6 +67,11 @@ class SurrogateConfig:
     """Std of Gaussian noise on the surrogate's action (a person is not a controller)."""
     fatigue: float = 1.0
     """Willingness to take over is ``fatigue ** episode`` (1.0 - never tires)."""
+    label_every_step: bool = False
+    """Say what it would do at every step it leaves to the agent (its expert's action, without
+    the noise), so that fine-tuning's supervised term learns in every state the agent drives
+    into (DAgger's labels), not only in the takeovers. A script can; a person labels only what
+    they drive."""
     seed: int = 0
     """Seed of the noise and fatigue draws."""
 
@@ -109,7 +114,7 @@ class SurrogateHuman:
 
     @property
     def settings(self) -> dict:
-        return {}
+        return {"label_every_step": True} if self.config.label_every_step else {}
 
     def notice(self, text: str) -> None:
         pass
@@ -149,7 +154,7 @@ class SurrogateHuman:
             else:
                 return GuideDecision(True, self._noisy(expert_action), self._in_control_reason)
         if not self.willing:
-            return GuideDecision(False, expert_action, None)
+            return self._leave(expert_action)
         gap = abs(float(expert_action[0] - agent_action[0]))
         self._disagreeing = self._disagreeing + 1 if gap > c.disagreement else 0
         if self._pending is None:
@@ -165,4 +170,9 @@ class SurrogateHuman:
                 self._held = 1
                 return GuideDecision(True, self._noisy(expert_action), reason)
             self._pending = (steps - 1, reason)
-        return GuideDecision(False, expert_action, None)
+        return self._leave(expert_action)
+
+    def _leave(self, expert_action: np.ndarray) -> GuideDecision:
+        """The agent keeps control; the expert's action is a label if the surrogate gives them."""
+        label = expert_action if self.config.label_every_step else None
+        return GuideDecision(False, expert_action, None, label)

@@ -71,6 +71,12 @@ def features_for(scenario_action: str, image_shape: tuple[int, int, int] = (45, 
             "shape": (1,),
             "names": [scenario_action],
         },
+        "complementary_info.guide_action": {
+            "dtype": "float32",
+            "shape": (1,),
+            "names": [scenario_action],
+        },
+        "complementary_info.is_labelled": flag,
         "complementary_info.collision": flag,
         "complementary_info.is_success": flag,
         "complementary_info.distance": scalar,
@@ -92,6 +98,16 @@ class Frame:
     collision: bool
     is_success: bool
     distance: float
+    guide_action: np.ndarray | None = None
+    """The guide's action or label for this state (default - ``action``)."""
+    is_labelled: bool | None = None
+    """The guide drove this step or labelled it (default - ``is_intervention``)."""
+
+    def __post_init__(self) -> None:
+        if self.guide_action is None:
+            self.guide_action = self.action
+        if self.is_labelled is None:
+            self.is_labelled = self.is_intervention
 
     def as_lerobot(self, task: str) -> dict:
         return {
@@ -105,6 +121,8 @@ class Frame:
             "complementary_info.policy_action": np.asarray(self.policy_action, np.float32).reshape(
                 1
             ),
+            "complementary_info.guide_action": np.asarray(self.guide_action, np.float32).reshape(1),
+            "complementary_info.is_labelled": np.array([self.is_labelled], bool),
             "complementary_info.collision": np.array([self.collision], bool),
             "complementary_info.is_success": np.array([self.is_success], bool),
             "complementary_info.distance": np.array([self.distance], np.float32),
@@ -194,6 +212,8 @@ COLUMNS = {
     "done": bool,
     "is_intervention": bool,
     "policy_action": np.float32,
+    "guide_action": np.float32,
+    "is_labelled": bool,
     "collision": bool,
     "is_success": bool,
     "distance": np.float32,
@@ -210,6 +230,17 @@ def episode_columns(frames: list[Frame]) -> dict[str, np.ndarray]:
     }
 
 
+def _labels(columns: dict[str, np.ndarray], i: int) -> dict:
+    """Step ``i``'s guide action and label flag; none in a journal written before they were
+    recorded (the frame's defaults then apply)."""
+    if "guide_action" not in columns:
+        return {}
+    return {
+        "guide_action": columns["guide_action"][i],
+        "is_labelled": columns["is_labelled"][i].item(),
+    }
+
+
 def frames_from_columns(columns: dict[str, np.ndarray]) -> list[Frame]:
     n = len(columns["image"])
     scalars = ("reward", "done", "is_intervention", "collision", "is_success", "distance")
@@ -221,6 +252,7 @@ def frames_from_columns(columns: dict[str, np.ndarray]) -> list[Frame]:
             action=columns["action"][i],
             policy_action=columns["policy_action"][i],
             **{k: columns[k][i].item() for k in scalars},
+            **_labels(columns, i),
         )
         for i in range(n)
     ]

@@ -240,7 +240,9 @@ def build_learner(config: FinetuneConfig, method: Method, device: torch.device) 
 
 
 def to_batch(sample: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    return {k: torch.from_numpy(np.ascontiguousarray(sample[k])) for k in TD3_BATCH_KEYS}
+    return {
+        k: torch.from_numpy(np.ascontiguousarray(sample[k])) for k in TD3_BATCH_KEYS if k in sample
+    }
 
 
 def add_to_buffer(buffer: ReplayBuffer, data: Transitions, penalty: float | None) -> None:
@@ -256,6 +258,8 @@ def add_to_buffer(buffer: ReplayBuffer, data: Transitions, penalty: float | None
             data.done[keep],
             data.is_intervention[keep],
             data.policy_action[keep],
+            data.guide_action[keep],
+            data.is_labelled[keep],
         )
 
 

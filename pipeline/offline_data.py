@@ -49,6 +49,11 @@ class Transitions:
     """(N,) bool - the guide was in control, I(s_t)."""
     policy_action: np.ndarray
     """(N, A) float32 what the agent proposed, a_RL."""
+    guide_action: np.ndarray
+    """(N, A) float32 the guide's action for s_t: its own where it drove, its label where it
+    only labelled; ``action`` elsewhere (where ``is_labelled`` is False, unused)."""
+    is_labelled: np.ndarray
+    """(N,) bool - the guide drove s_t or labelled it: the supervised term's samples."""
     episode_index: np.ndarray
     """(N,) int64 dataset episode of each step."""
 
@@ -106,6 +111,10 @@ def load_transitions(
     def column(name: str) -> np.ndarray:
         return np.asarray(table[name])[order]
 
+    # Datasets recorded before the guide's labels hold its actions only where it drove.
+    labelled = "complementary_info.is_labelled" in dataset.meta.features
+    intervention = column("complementary_info.is_intervention")
+
     if observation == "frames":
         views = decode_images(dataset.hf_dataset.data.column("observation.image"))[order]
     else:
@@ -117,9 +126,22 @@ def load_transitions(
         action=column("action"),
         reward=column("next.reward"),
         done=column("next.done"),
-        is_intervention=column("complementary_info.is_intervention"),
+        is_intervention=intervention,
         policy_action=column("complementary_info.policy_action"),
+        guide_action=column("complementary_info.guide_action") if labelled else column("action"),
+        is_labelled=column("complementary_info.is_labelled") if labelled else intervention,
     )
+
+
+STEP_COLUMNS = (
+    "action",
+    "reward",
+    "done",
+    "is_intervention",
+    "policy_action",
+    "guide_action",
+    "is_labelled",
+)
 
 
 def transitions_from_frames(
@@ -135,15 +157,25 @@ def transitions_from_frames(
         views,
         np.full(len(frames), episode, np.int64),
         observation,
-        **{k: columns[k] for k in ("action", "reward", "done", "is_intervention", "policy_action")},
+        **{k: columns[k] for k in STEP_COLUMNS},
     )
 
 
 def assemble(
-    views, episode, observation, action, reward, done, is_intervention, policy_action
+    views,
+    episode,
+    observation,
+    action,
+    reward,
+    done,
+    is_intervention,
+    policy_action,
+    guide_action=None,
+    is_labelled=None,
 ) -> Transitions:
     """Transitions from per-step columns ordered by episode, then step. ``views``: the RGB
-    frames (frames; stacked here with their predecessors) or the object states (objects)."""
+    frames (frames; stacked here with their predecessors) or the object states (objects).
+    Without the guide's labels, it labelled the steps it drove (``action``, ``is_intervention``)."""
     first = np.concatenate([[True], episode[1:] != episode[:-1]])
     last = np.concatenate([episode[1:] != episode[:-1], [True]])
     index = np.arange(len(episode))
@@ -162,6 +194,12 @@ def assemble(
         bootstrap=~last | done,
         is_intervention=np.asarray(is_intervention).reshape(-1).astype(bool),
         policy_action=np.asarray(policy_action, np.float32).reshape(n, -1),
+        guide_action=np.asarray(
+            action if guide_action is None else guide_action, np.float32
+        ).reshape(n, -1),
+        is_labelled=np.asarray(is_intervention if is_labelled is None else is_labelled)
+        .reshape(-1)
+        .astype(bool),
         episode_index=np.asarray(episode, np.int64),
     )
 

@@ -20,10 +20,26 @@ from __future__ import annotations
 
 import numpy as np
 
-KEYS = ("state", "action", "reward", "next_state", "done", "is_intervention", "policy_action")
+KEYS = (
+    "state",
+    "action",
+    "reward",
+    "next_state",
+    "done",
+    "is_intervention",
+    "policy_action",
+    "guide_action",
+    "is_labelled",
+)
 
 
-def _pack(*values) -> dict:
+def _pack(state, action, reward, next_state, done, is_intervention, policy_action,
+          guide_action, is_labelled) -> dict:  # fmt: skip
+    """The transition's columns; without the guide's labels it labelled what it drove."""
+    guide_action = action if guide_action is None else guide_action
+    is_labelled = is_intervention if is_labelled is None else is_labelled
+    values = (state, action, reward, next_state, done, is_intervention, policy_action,
+              guide_action, is_labelled)  # fmt: skip
     return dict(zip(KEYS, values, strict=True))
 
 
@@ -88,7 +104,9 @@ class SumTree:
 
 
 class ReplayBuffer:
-    """Circular replay buffer of (s, a, r, s', done, I, a_policy), uniform or prioritized."""
+    """Circular replay buffer of (s, a, r, s', done, I, a_policy, a_guide, labelled), uniform or
+    prioritized. ``a_guide`` and ``labelled`` are the guide's action or label for s and whether
+    it gave one (default - ``a`` and ``I``: it labels what it drives)."""
 
     def __init__(
         self,
@@ -129,6 +147,8 @@ class ReplayBuffer:
             "done": np.zeros(n, dtype=bool),
             "is_intervention": np.zeros(n, dtype=bool),
             "policy_action": np.zeros((n, *a), dtype=np.float32),
+            "guide_action": np.zeros((n, *a), dtype=np.float32),
+            "is_labelled": np.zeros(n, dtype=bool),
         }
         self._item_shapes = {k: v.shape[1:] for k, v in self._data.items()}
         self.tree = SumTree(self.capacity)
@@ -139,16 +159,22 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self._size
 
-    def add(self, state, action, reward, next_state, done, is_intervention, policy_action) -> None:
+    def add(
+        self, state, action, reward, next_state, done, is_intervention, policy_action,
+        guide_action=None, is_labelled=None,
+    ) -> None:  # fmt: skip
         """Store one transition."""
-        item = _pack(state, action, reward, next_state, done, is_intervention, policy_action)
+        item = _pack(state, action, reward, next_state, done, is_intervention, policy_action,
+                     guide_action, is_labelled)  # fmt: skip
         self._write({k: self._check(k, v, batched=False)[None] for k, v in item.items()})
 
     def add_batch(
-        self, state, action, reward, next_state, done, is_intervention, policy_action
-    ) -> None:
+        self, state, action, reward, next_state, done, is_intervention, policy_action,
+        guide_action=None, is_labelled=None,
+    ) -> None:  # fmt: skip
         """Store n transitions at once (arrays with a leading n axis), e.g. a whole episode."""
-        batch = _pack(state, action, reward, next_state, done, is_intervention, policy_action)
+        batch = _pack(state, action, reward, next_state, done, is_intervention, policy_action,
+                      guide_action, is_labelled)  # fmt: skip
         batch = {k: self._check(k, v, batched=True) for k, v in batch.items()}
         lengths = {len(v) for v in batch.values()}
         if len(lengths) != 1:
@@ -175,7 +201,7 @@ class ReplayBuffer:
             index = self.rng.integers(0, self._size, size=batch_size)
             weight = np.ones(batch_size, dtype=np.float32)
         out = {k: v[index] for k, v in self._data.items()}
-        for k in ("done", "is_intervention"):
+        for k in ("done", "is_intervention", "is_labelled"):
             out[k] = out[k].astype(np.float32)
         out["weight"] = weight
         out["index"] = index

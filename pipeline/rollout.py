@@ -178,6 +178,7 @@ class _Unpaced:
 
 def _frame(obs, executed, proposed, reward, terminated, decision, info) -> Frame:
     policy_action = executed if proposed is None else proposed
+    label = executed if decision.takeover or decision.label is None else decision.label
     return Frame(
         image=obs["image"],
         state=obs["state"],
@@ -190,6 +191,8 @@ def _frame(obs, executed, proposed, reward, terminated, decision, info) -> Frame
         collision=bool(info["collision"]),
         is_success=bool(info["is_success"]),
         distance=float(info["distance"]),
+        guide_action=np.asarray(label, np.float32).reshape(1),
+        is_labelled=bool(decision.takeover or decision.label is not None),
     )
 
 

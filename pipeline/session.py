@@ -97,7 +97,9 @@ A LeRobotDataset v3.0 recorded by pta-rlhg on highway-env.
 Features: `observation.image` (the camera RGB frame), `observation.state`, `action`, `next.reward`,
 `next.done`, `complementary_info.is_intervention` (the guide was in control),
 `complementary_info.policy_action` (the agent's proposal; equal to `action` in demonstrations),
-`complementary_info.collision`, `complementary_info.is_success`, `complementary_info.distance`.
+`complementary_info.guide_action` and `complementary_info.is_labelled` (the guide's action or
+label for the state, and whether it gave one: where it drove, or every step for a surrogate that
+labels them all), `complementary_info.collision`, `complementary_info.is_success`, `complementary_info.distance`.
 """
     tmp = root / "README.md.tmp"
     tmp.write_text(card)
@@ -107,8 +109,9 @@ Features: `observation.image` (the camera RGB frame), `observation.state`, `acti
 def _guide_line(row: dict) -> str:
     """How the card names an episode's guide: the surrogate as such, a person's with its
     settings, e.g. ``gamepad (profile=g29, realtime_factor=0.5)``."""
-    if row["surrogate"]:
-        return "surrogate (scripted stand-in, not a person)"
     settings = row.get("guide_settings") or {}
+    if row["surrogate"]:
+        labels = ", labelling every step" if settings.get("label_every_step") else ""
+        return f"surrogate (scripted stand-in, not a person{labels})"
     details = ", ".join(f"{key}={value}" for key, value in sorted(settings.items()))
     return f"{row['guide']} ({details})" if details else row["guide"]

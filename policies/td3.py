@@ -7,9 +7,13 @@ One :meth:`TD3Learner.update` is one pass of Algorithm 1's update lines on a sam
   human's ``a^H`` wherever the human intervened (Eq. 10/14), weighted by the prioritized-replay
   importance weights ``w``;
 - every ``policy_delay``-th update ("if delay end"): the actor on
-  ``mean(-Q1(s, pi(s))) + w_I sum(I ||a - pi(s)||^2)`` (Eq. 15, with the squared error summed
-  over the intervention samples as in the Hug-RL code; ``human_guidance=False`` drops the second
-  term: plain TD3, Eq. 11), then the soft target update of Eq. 12 for actor and critics.
+  ``mean(-Q1(s, pi(s))) + w_I sum(L ||a_G - pi(s)||^2)`` (Eq. 15, with the squared error summed
+  over the labelled samples as in the Hug-RL code; ``human_guidance=False`` drops the second
+  term: plain TD3, Eq. 11), then the soft target update of Eq. 12 for actor and critics. ``L``
+  marks the states the guide labelled and ``a_G`` is its label; a guide labels what it drives,
+  so by default ``L = I`` and ``a_G = a``: Eq. 15 as written. A guide that also labels the
+  states it leaves to the agent (the surrogate's ``label_every_step``) teaches the actor there
+  too, while the critic still learns the executed action.
 
 Reward shaping (Eq. 16) happens where transitions are stored, not here: ``reward`` is used as is.
 """
@@ -69,8 +73,19 @@ class TD3Config:
             raise ValueError("policy_noise, noise_clip and w_intervention must be non-negative")
 
 
-BATCH_KEYS = ("state", "action", "reward", "next_state", "done", "is_intervention", "weight")
-"""What :meth:`TD3Learner.update` reads from a batch (``weight`` is optional)."""
+BATCH_KEYS = (
+    "state",
+    "action",
+    "reward",
+    "next_state",
+    "done",
+    "is_intervention",
+    "guide_action",
+    "is_labelled",
+    "weight",
+)
+"""What :meth:`TD3Learner.update` reads from a batch (``guide_action``, ``is_labelled`` and
+``weight`` are optional)."""
 
 
 def per_sample(batch: dict[str, torch.Tensor], key: str, size: int) -> torch.Tensor:
@@ -118,7 +133,9 @@ class TD3Learner:
         ``batch`` (tensors or numpy arrays; other keys are ignored): ``state``/``next_state``
         (B, *state_shape) policy states, ``action`` (B, A) as executed, ``reward``
         (B,) already shaped, ``done`` (B,) terminal (not time-limit) flags, ``is_intervention``
-        (B,), optional ``weight`` (B,) importance-sampling weights.
+        (B,), optional ``guide_action`` (B, A) and ``is_labelled`` (B,) the guide's labels and
+        where it gave them (default - ``action`` where ``is_intervention``), optional ``weight``
+        (B,) importance-sampling weights.
 
         Returns ``critic_loss`` (both critics' weighted squared TD errors, summed: their
         parameters are disjoint, so this is each critic minimising its own Eq. 14), ``q1_mean``,
@@ -135,6 +152,12 @@ class TD3Learner:
         action = batch["action"].float().reshape(size, -1)
         reward, done = per_sample(batch, "reward", size), per_sample(batch, "done", size)
         is_intervention = per_sample(batch, "is_intervention", size)
+        label = (
+            batch["guide_action"].float().reshape(size, -1) if "guide_action" in batch else action
+        )
+        is_labelled = (
+            per_sample(batch, "is_labelled", size) if "is_labelled" in batch else is_intervention
+        )
         weight = per_sample(batch, "weight", size) if "weight" in batch else torch.ones_like(reward)
 
         target = self.critic_target_value(next_inputs, reward, done)
@@ -156,7 +179,7 @@ class TD3Learner:
         }
         if self.updates % self.config.policy_delay == 0:
             if self.updates > self.config.actor_warmup:
-                actor_loss = self.actor_loss_prepared(inputs, action, is_intervention)
+                actor_loss = self.actor_loss_prepared(inputs, label, is_labelled)
                 self.actor_optimizer.zero_grad(set_to_none=True)
                 actor_loss.backward(inputs=list(self.actor.parameters()))
                 self.actor_optimizer.step()
@@ -180,13 +203,14 @@ class TD3Learner:
         return reward + self.config.gamma * (1.0 - done) * torch.minimum(q1, q2)
 
     def actor_loss(
-        self, state: torch.Tensor, action: torch.Tensor, is_intervention: torch.Tensor
+        self, state: torch.Tensor, label: torch.Tensor, is_labelled: torch.Tensor
     ) -> torch.Tensor:
-        """Eq. 15: ``mean(-Q1(s, pi(s))) + w_I sum(I ||a - pi(s)||^2)`` for a batch of states."""
-        return self.actor_loss_prepared(self.actor.prepare(state), action, is_intervention)
+        """Eq. 15: ``mean(-Q1(s, pi(s))) + w_I sum(L ||a_G - pi(s)||^2)`` for a batch of states,
+        their guide labels ``a_G`` and the flags ``L`` of the labelled ones."""
+        return self.actor_loss_prepared(self.actor.prepare(state), label, is_labelled)
 
     def actor_loss_prepared(
-        self, inputs: torch.Tensor, action: torch.Tensor, is_intervention: torch.Tensor
+        self, inputs: torch.Tensor, label: torch.Tensor, is_labelled: torch.Tensor
     ) -> torch.Tensor:
         """:meth:`actor_loss` on states already converted by the actor's ``prepare``.
 
@@ -199,8 +223,8 @@ class TD3Learner:
         q1 = self.critic.head(features, policy_action)[0]
         loss = -q1.mean()
         if self.config.human_guidance:
-            squared_error = ((action.to(policy_action.dtype) - policy_action) ** 2).sum(dim=-1)
-            guided = is_intervention.to(policy_action.dtype) * squared_error
+            squared_error = ((label.to(policy_action.dtype) - policy_action) ** 2).sum(dim=-1)
+            guided = is_labelled.to(policy_action.dtype) * squared_error
             loss = loss + self.config.w_intervention * guided.sum()
         return loss
 

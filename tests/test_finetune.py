@@ -14,7 +14,9 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from safetensors.torch import load_file
 
 from evaluation.intervention_probe import ProbeConfig, probe
+from guides import SurrogateConfig
 from pipeline.finetune import METHODS, FinetuneConfig, finetune
+from pipeline.offline_data import load_transitions
 from pipeline.pretrain import PretrainConfig, pretrain
 from pipeline.record import RecordConfig, record
 from pipeline.writer import wait_for_writer
@@ -200,6 +202,31 @@ def test_the_demonstrations_enter_the_replay_of_pretrained_guided_methods_only(s
         assert int(rows(out)[0]["steps"]) < 100
         assert (int(rows(out)[0]["updates"]) > 0) == replayed[name]
     assert replayed == {"pta-rlhg": True, "hug-rl": False}
+
+
+def test_a_surrogate_labelling_every_step_labels_the_guided_episodes_in_the_dataset(
+    setup, tmp_path
+):
+    _, demos, inits = setup
+    dataset = tmp_path / "online"
+    finetune(
+        FinetuneConfig(
+            init=inits["pta"],
+            dataset=str(dataset),
+            demonstrations=str(demos),
+            out=str(tmp_path / "run"),
+            episodes=2,
+            unguided_episodes=1,
+            surrogate=SurrogateConfig(label_every_step=True),
+            **SMALL,
+        )
+    )
+    wait_for_writer(dataset)
+    data = load_transitions(dataset)
+    guided, unguided = data.episode_index == 0, data.episode_index == 1
+    assert data.is_labelled[guided].all() and not data.is_labelled[unguided].any()
+    assert (data.guide_action[guided] != data.action[guided]).any(), "labels, not the actions"
+    assert "labelling every step" in (dataset / "README.md").read_text()
 
 
 def test_updates_per_step_multiplies_the_gradient_updates_per_episode(setup, tmp_path):

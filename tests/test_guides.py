@@ -62,6 +62,20 @@ def test_surrogate_takes_over_after_disagreement_and_reaction_delay(overtake):
     assert all(flags[first : first + config.min_hold])
 
 
+def test_a_surrogate_that_labels_every_step_says_what_its_expert_would_do(overtake):
+    labelling = SurrogateHuman("overtake", SurrogateConfig(label_every_step=True))
+    silent = SurrogateHuman("overtake")
+    expert = OvertakeExpert(perception=labelling.expert.perception)
+    for _ in range(10):
+        wanted = np.asarray(expert(overtake), np.float32)
+        decision = labelling(overtake, wanted + 0.1)  # close enough that it leaves the agent be
+        assert not decision.takeover
+        np.testing.assert_allclose(decision.label, wanted, atol=1e-6)
+        assert silent(overtake, wanted + 0.1).label is None
+        overtake.step(wanted)
+    assert labelling.settings == {"label_every_step": True} and silent.settings == {}
+
+
 @pytest.mark.parametrize("bias", [0.25, -0.25])
 def test_a_lane_change_is_not_danger_but_drifting_off_the_road_is(bias):
     """An agent a quarter off the expert's steering (within the disagreement rule) changes lane

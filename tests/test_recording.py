@@ -17,6 +17,7 @@ import scenarios
 from guides import SurrogateConfig, SurrogateHuman
 from pipeline.dataset import DatasetError, episode_columns, features_for, total_episodes
 from pipeline.mcap_log import McapLog, summarize
+from pipeline.offline_data import load_transitions
 from pipeline.record import RecordConfig, record
 from pipeline.rollout import run_episode
 from pipeline.writer import EpisodeWriter, journal_dir, wait_for_writer
@@ -78,6 +79,36 @@ def test_intervention_flags_and_policy_actions_round_trip_exactly(tmp_path):
     np.testing.assert_array_equal(proposed, np.float32(0.9))
     np.testing.assert_array_equal(executed, np.concatenate([f.action for f in frames]))
     assert flags.any() and not flags.all()
+
+
+def test_the_guides_labels_round_trip_and_older_datasets_load_without_them(tmp_path):
+    env = gym.make(scenarios.ENV_IDS["overtake"])
+    guide = SurrogateHuman("overtake", SurrogateConfig(disagreement_steps=1, label_every_step=True))
+    swerving = lambda obs: np.array([0.9], np.float32)  # noqa: E731 - an agent that drifts right
+    frames, summary = run_episode(env, guide, 0, seed=4, agent=swerving)
+    assert summary.interventions >= 1 and all(f.is_labelled for f in frames)
+    left = [f for f in frames if not f.is_intervention]
+    assert left and all(f.guide_action[0] != f.action[0] for f in left)  # the label, not 0.9
+    task, features = env.unwrapped.TASK, features_for("steering")
+    root = tmp_path / "labelled"
+    with EpisodeWriter(root, "local/labelled", 5, features, task) as w:
+        w.write(frames)
+    data = load_transitions(root)
+    np.testing.assert_array_equal(data.guide_action[:, 0], [f.guide_action[0] for f in frames])
+    assert data.is_labelled.all() and not data.is_intervention.all()
+    # A dataset recorded before the labels: the guide labelled the steps it drove.
+    older = {k: v for k, v in features.items() if "guide_action" not in k and "labelled" not in k}
+    dataset = LeRobotDataset.create("local/older", 5, features=older, root=tmp_path / "older",
+                                    use_videos=False)  # fmt: skip
+    for frame in frames:
+        row = frame.as_lerobot(task)
+        dataset.add_frame({k: v for k, v in row.items() if k in older or k == "task"})
+    dataset.save_episode()
+    dataset.finalize()
+    old = load_transitions(tmp_path / "older")
+    np.testing.assert_array_equal(old.is_labelled, old.is_intervention)
+    np.testing.assert_array_equal(old.guide_action, old.action)
+    np.testing.assert_array_equal(old.action, data.action)
 
 
 def test_append_and_schema_mismatch(tmp_path):

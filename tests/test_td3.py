@@ -74,6 +74,30 @@ def test_the_supervised_term_is_summed_so_it_does_not_shrink_with_the_batch():
     assert supervised(small) > 0
 
 
+def test_labels_of_states_left_to_the_agent_pull_the_actor_toward_the_label():
+    """A guide's label where the agent drove (``is_labelled``, not ``is_intervention``) is the
+    supervised term's target; the executed action stays the critic's."""
+    learner = make_learner(w_intervention=1.0, policy_delay=1, actor_lr=1e-3)
+    batch = make_batch(size=16, interventions=0.0)
+    batch["guide_action"] = torch.full((16, 1), 0.8)
+    batch["is_labelled"] = torch.ones(16, dtype=torch.bool)
+    state = batch["state"]
+    supervised = learner.actor_loss(state, batch["guide_action"], batch["is_labelled"])
+    expected = ((0.8 - learner.actor(state)) ** 2).sum() - q1_of_policy(learner, state).mean()
+    torch.testing.assert_close(supervised, expected)
+    before = (learner.actor(state) - 0.8).abs().mean().item()
+    for _ in range(30):
+        learner.update(batch)
+    after = (learner.actor(state) - 0.8).abs().mean().item()
+    assert after < 0.5 * before
+    # Without the labels the same batch has no supervised samples: the actor follows -Q alone.
+    plain = make_learner(w_intervention=1.0, policy_delay=1, actor_lr=1e-3)
+    unlabelled = {k: v for k, v in batch.items() if k not in ("guide_action", "is_labelled")}
+    for _ in range(30):
+        plain.update(unlabelled)
+    assert (plain.actor(state) - 0.8).abs().mean().item() > after
+
+
 def test_critic_loss_falls_on_a_fixed_batch():
     learner = make_learner(critic_lr=1e-3)
     batch = make_batch(size=32)
