@@ -88,6 +88,8 @@ class Run:
     guide: str = "none"
     surrogate: bool = False
     episodes: list[dict] = field(default_factory=list)
+    labels_every_step: bool = False
+    """The surrogate labelled every step of the guided episodes, not only its takeovers."""
     final_window: int = 0
     tests: list[dict] = field(default_factory=list)
     """metrics.json contents of every evaluation of this run."""
@@ -112,6 +114,7 @@ def discover(root: Path) -> list[Run]:
             info.get("guide", "none"),
             bool(info.get("surrogate", False)),
             rows,
+            bool(info.get("labels_every_step", False)),
             int(info.get("final_window", 0)),
             probe=json.loads(curve.read_text())["results"] if curve.exists() else [],
         )
@@ -508,8 +511,9 @@ def report(config: ReportConfig) -> Path:
     rank = {m: k for k, m in enumerate(METHOD_ORDER)}
     for run in sorted(runs, key=lambda r: (r.scenario, rank.get(r.method, 99), r.method, r.seed)):
         if run.episodes:
+            labels = "; labels every step" if run.labels_every_step else ""
             guide = (
-                "surrogate human (a scripted stand-in, not a person)"
+                f"surrogate human (a scripted stand-in, not a person{labels})"
                 if run.surrogate
                 else ("a person" if run.guide in ("keyboard", "gamepad") else run.guide)
             )

@@ -71,6 +71,10 @@ class Profile:
     object_scenarios: tuple[str, ...] = ()
     """Scenarios whose policies read the object-level state: TEBC and every RL method on the
     object-level actor (``--policy=objects``, ``--observation=objects``) instead of the frames."""
+    labels_every_step: tuple[str, ...] = ()
+    """Scenarios whose surrogate labels every step of the guided fine-tuning episodes
+    (``--surrogate.label_every_step=true``), so that the supervised term teaches the actor in
+    the states it drives into: labels a script gives, a person only where they drive."""
     probe_episodes: int = 40
     """Episodes of the intervention probe driven by each guided run's initial actor and
     snapshots, for Fig. 7's curve (0 - no probe)."""
@@ -287,6 +291,8 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
         f"--device={device}",
         *profile.traffic_options(scenario, "finetune"),
     ]
+    if scenario in profile.labels_every_step and METHODS[method].guidance:
+        command.append("--surrogate.label_every_step=true")
     needs = [f"{scenario}/record"]
     if method in PRETRAINED_BY:
         command.append(f"--init={root / scenario / PRETRAINED_BY[method]}")

@@ -704,6 +704,7 @@ def _summarize(out: Path, config: FinetuneConfig, timing: dict, guide) -> dict:
         "episodes": len(rows),
         "guide": "none" if guide is None else guide.kind,
         "surrogate": bool(guide is not None and guide.is_surrogate),
+        "labels_every_step": bool(guide is not None and guide.settings.get("label_every_step")),
         "final_window": len(tail),
         "final_window_guided": not unguided,
         "final_return_mean": mean("return", tail),

@@ -99,7 +99,8 @@ Features: `observation.image` (the camera RGB frame), `observation.state`, `acti
 `complementary_info.policy_action` (the agent's proposal; equal to `action` in demonstrations),
 `complementary_info.guide_action` and `complementary_info.is_labelled` (the guide's action or
 label for the state, and whether it gave one: where it drove, or every step for a surrogate that
-labels them all), `complementary_info.collision`, `complementary_info.is_success`, `complementary_info.distance`.
+labels them all), `complementary_info.collision`, `complementary_info.is_success`,
+`complementary_info.distance`.
 """
     tmp = root / "README.md.tmp"
     tmp.write_text(card)
