@@ -117,6 +117,17 @@ def test_a_profiles_training_traffic_reaches_recording_and_fine_tuning_only():
         assert options == expected.get(key, set()), trial.name
 
 
+def test_every_step_labels_reach_the_guided_runs_of_their_scenarios_only():
+    from dataclasses import replace
+
+    flag = "--surrogate.label_every_step=true"
+    _, root, datasets = resolve(StudyConfig(profile="quick"))
+    labelled = replace(PROFILES["quick"], labels_every_step=("left_turn",))
+    with_flag = {t.name for t in plan(labelled, root, datasets) if flag in t.command}
+    expected = {f"left_turn/{m}-s{s}" for m in ("pta-rlhg", "pa-rlhg", "hug-rl") for s in (0, 1, 2)}
+    assert with_flag == expected
+
+
 def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
     both = ["overtake", "left_turn"]
     profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=both))
