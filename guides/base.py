@@ -19,9 +19,10 @@ class GuideDecision:
     reason: str | None = None
     """Why the guide is in control (``demonstration``, ``danger``, ``disagreement``, ...)."""
     label: np.ndarray | None = None
-    """What the guide would do at a step it leaves to the agent, shape (1,), when it says so
-    (the surrogate with ``label_every_step``: its expert's action); None - no label. A step the
-    guide drives is labelled by ``action`` itself."""
+    """The action the guide means for this state, shape (1,), when it says one: the surrogate's
+    expert's action without its noise, at the steps it drives and (with ``label_every_step``)
+    at those it leaves to the agent. None - a step it drives is labelled by ``action`` itself
+    (a person's label is what they did), a step it leaves has no label."""
 
 
 class SessionEnded(KeyboardInterrupt):

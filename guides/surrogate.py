@@ -64,7 +64,10 @@ class SurrogateConfig:
     min_hold: int = 5
     """Once in control, keep it for at least this many steps."""
     action_noise: float = 0.05
-    """Std of Gaussian noise on the surrogate's action (a person is not a controller)."""
+    """Std of Gaussian noise on the surrogate's action (a person is not a controller). What it
+    drives is noisy, its label (``complementary_info.guide_action``) is not: recorded with
+    more noise, demonstrations visit the states a clone drifts into, labelled (DART, Laskey et
+    al., 2017)."""
     fatigue: float = 1.0
     """Willingness to take over is ``fatigue ** episode`` (1.0 - never tires)."""
     label_every_step: bool = False
@@ -143,7 +146,7 @@ class SurrogateHuman:
     def __call__(self, env, agent_action: np.ndarray | None) -> GuideDecision:
         expert_action = self.expert(env)
         if agent_action is None:
-            return GuideDecision(True, self._noisy(expert_action), "demonstration")
+            return self._drive(expert_action, "demonstration")
         c = self.config
         if self._in_control_reason is not None:
             self._held += 1
@@ -152,7 +155,7 @@ class SurrogateHuman:
             if self._held >= c.min_hold and calm and agrees:
                 self._in_control_reason = None
             else:
-                return GuideDecision(True, self._noisy(expert_action), self._in_control_reason)
+                return self._drive(expert_action, self._in_control_reason)
         if not self.willing:
             return self._leave(expert_action)
         gap = abs(float(expert_action[0] - agent_action[0]))
@@ -168,9 +171,13 @@ class SurrogateHuman:
                 self._pending = None
                 self._in_control_reason = reason
                 self._held = 1
-                return GuideDecision(True, self._noisy(expert_action), reason)
+                return self._drive(expert_action, reason)
             self._pending = (steps - 1, reason)
         return self._leave(expert_action)
+
+    def _drive(self, expert_action: np.ndarray, reason: str) -> GuideDecision:
+        """The surrogate drives: its expert's action with its noise, labelled without it."""
+        return GuideDecision(True, self._noisy(expert_action), reason, expert_action)
 
     def _leave(self, expert_action: np.ndarray) -> GuideDecision:
         """The agent keeps control; the expert's action is a label if the surrogate gives them."""

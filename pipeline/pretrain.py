@@ -79,7 +79,8 @@ class PretrainConfig:
 
 
 def bc_loss(actor: torch.nn.Module, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """Eq. 5: mean squared error between the policy's and the demonstrated action."""
+    """Eq. 5: mean squared error between the policy's and the demonstrated action (the guide's
+    label, ``Transitions.guide_action``: for the surrogate, its action without its noise)."""
     return torch.mean((actor(state) - action) ** 2)
 
 
@@ -91,7 +92,7 @@ def validation_loss(actor: torch.nn.Module, data: Transitions, batch_size: int) 
     with torch.inference_mode():
         for start in range(0, len(data), batch_size):
             state = torch.from_numpy(data.state[start : start + batch_size]).to(device)
-            action = torch.from_numpy(data.action[start : start + batch_size]).to(device)
+            action = torch.from_numpy(data.guide_action[start : start + batch_size]).to(device)
             total += bc_loss(actor, state, action).item() * len(action)
     return total / len(data)
 
@@ -188,7 +189,7 @@ def explained_variance(mse: float, data: Transitions) -> float | None:
     the policy explains (0: no better than their mean; None without validation data)."""
     if len(data) == 0 or not np.isfinite(mse):
         return None
-    variance = float(np.mean(np.var(data.action, axis=0)))
+    variance = float(np.mean(np.var(data.guide_action, axis=0)))
     return 1.0 - mse / variance if variance > 0 else None
 
 
@@ -210,7 +211,8 @@ def fit_bc(actor, train: Transitions, val: Transitions, config: PretrainConfig, 
         if actor.config.observation == "frames":
             inputs = random_shift(inputs, config.shift, shifts)
         prediction = actor.forward_prepared(inputs.to(device))
-        loss = torch.mean((prediction - torch.from_numpy(train.action[rows]).to(device)) ** 2)
+        target = torch.from_numpy(train.guide_action[rows]).to(device)
+        loss = torch.mean((prediction - target) ** 2)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -178,7 +178,7 @@ class _Unpaced:
 
 def _frame(obs, executed, proposed, reward, terminated, decision, info) -> Frame:
     policy_action = executed if proposed is None else proposed
-    label = executed if decision.takeover or decision.label is None else decision.label
+    label = decision.label if decision.label is not None else executed
     return Frame(
         image=obs["image"],
         state=obs["state"],

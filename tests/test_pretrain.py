@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import scenarios
+from guides import SurrogateConfig
 from pipeline.agent import PolicyAgent
 from pipeline.offline_data import load_transitions, shaped_reward, split_episodes
 from pipeline.pretrain import PretrainConfig, pretrain
@@ -83,6 +84,27 @@ def test_a_tiny_real_bc_run_fits_the_demonstrations_and_saves_a_loadable_policy(
             actor(torch.from_numpy(state)).numpy(),
             load_policy(out / "pretrained_model")(torch.from_numpy(state)).numpy(),
         )
+
+
+def test_cloning_fits_the_surrogates_labels_not_its_noisy_driving(tmp_path):
+    """Demonstrations driven with noise (DART) are cloned on the expert's clean labels."""
+    root = tmp_path / "noisy-demos"
+    noisy = SurrogateConfig(action_noise=0.5)
+    record(
+        RecordConfig(scenario="overtake", episodes=2, dataset=str(root), seed=7, surrogate=noisy)
+    )
+    data = load_transitions(root)
+    noise = data.action - data.guide_action
+    assert data.is_labelled.all() and 0.3 < noise.std() < 0.6
+    out = tmp_path / "bc"
+    config = PretrainConfig(dataset=str(root), policy="pta", out=str(out), steps=300,
+                            batch_size=32, eval_episodes=0, lr=1e-3, keep_best=False)  # fmt: skip
+    pretrain(config)
+    actor = load_policy(out / "pretrained_model", scenario="overtake")
+    with torch.inference_mode():
+        predicted = actor(torch.from_numpy(data.state)).numpy()
+    to_labels = ((predicted - data.guide_action) ** 2).mean()
+    assert to_labels < 0.5 * ((predicted - data.action) ** 2).mean()
 
 
 def test_test_seeds_are_disjoint_from_training_and_between_runs():

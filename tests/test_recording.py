@@ -89,6 +89,8 @@ def test_the_guides_labels_round_trip_and_older_datasets_load_without_them(tmp_p
     assert summary.interventions >= 1 and all(f.is_labelled for f in frames)
     left = [f for f in frames if not f.is_intervention]
     assert left and all(f.guide_action[0] != f.action[0] for f in left)  # the label, not 0.9
+    driven = [f for f in frames if f.is_intervention]
+    assert any(f.guide_action[0] != f.action[0] for f in driven), "labelled without the noise"
     task, features = env.unwrapped.TASK, features_for("steering")
     root = tmp_path / "labelled"
     with EpisodeWriter(root, "local/labelled", 5, features, task) as w:
