@@ -65,9 +65,8 @@ class SurrogateConfig:
     """Once in control, keep it for at least this many steps."""
     action_noise: float = 0.05
     """Std of Gaussian noise on the surrogate's action (a person is not a controller). What it
-    drives is noisy, its label (``complementary_info.guide_action``) is not: recorded with
-    more noise, demonstrations visit the states a clone drifts into, labelled (DART, Laskey et
-    al., 2017)."""
+    drives is noisy, its label (``complementary_info.guide_action``, what behaviour cloning
+    fits) is not."""
     fatigue: float = 1.0
     """Willingness to take over is ``fatigue ** episode`` (1.0 - never tires)."""
     label_every_step: bool = False
