@@ -111,9 +111,9 @@ def load_transitions(
     def column(name: str) -> np.ndarray:
         return np.asarray(table[name])[order]
 
-    # Datasets recorded before the guide's labels hold its actions only where it drove.
-    labelled = "complementary_info.is_labelled" in dataset.meta.features
-    intervention = column("complementary_info.is_intervention")
+    def optional(name: str) -> np.ndarray | None:
+        """A column that datasets recorded before it existed lack (assemble's default then)."""
+        return column(name) if name in dataset.meta.features else None
 
     if observation == "frames":
         views = decode_images(dataset.hf_dataset.data.column("observation.image"))[order]
@@ -126,10 +126,10 @@ def load_transitions(
         action=column("action"),
         reward=column("next.reward"),
         done=column("next.done"),
-        is_intervention=intervention,
+        is_intervention=column("complementary_info.is_intervention"),
         policy_action=column("complementary_info.policy_action"),
-        guide_action=column("complementary_info.guide_action") if labelled else column("action"),
-        is_labelled=column("complementary_info.is_labelled") if labelled else intervention,
+        guide_action=optional("complementary_info.guide_action"),
+        is_labelled=optional("complementary_info.is_labelled"),
     )
 
 

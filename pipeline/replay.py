@@ -33,14 +33,13 @@ KEYS = (
 )
 
 
-def _pack(state, action, reward, next_state, done, is_intervention, policy_action,
-          guide_action, is_labelled) -> dict:  # fmt: skip
-    """The transition's columns; without the guide's labels it labelled what it drove."""
-    guide_action = action if guide_action is None else guide_action
-    is_labelled = is_intervention if is_labelled is None else is_labelled
-    values = (state, action, reward, next_state, done, is_intervention, policy_action,
-              guide_action, is_labelled)  # fmt: skip
-    return dict(zip(KEYS, values, strict=True))
+def _pack(*columns, guide_action=None, is_labelled=None) -> dict:
+    """The transition's columns (``KEYS`` order); without the guide's labels it labelled what it
+    drove."""
+    item = dict(zip(KEYS[:-2], columns, strict=True))
+    item["guide_action"] = item["action"] if guide_action is None else guide_action
+    item["is_labelled"] = item["is_intervention"] if is_labelled is None else is_labelled
+    return item
 
 
 class SumTree:
@@ -160,21 +159,55 @@ class ReplayBuffer:
         return self._size
 
     def add(
-        self, state, action, reward, next_state, done, is_intervention, policy_action,
-        guide_action=None, is_labelled=None,
-    ) -> None:  # fmt: skip
+        self,
+        state,
+        action,
+        reward,
+        next_state,
+        done,
+        is_intervention,
+        policy_action,
+        guide_action=None,
+        is_labelled=None,
+    ) -> None:
         """Store one transition."""
-        item = _pack(state, action, reward, next_state, done, is_intervention, policy_action,
-                     guide_action, is_labelled)  # fmt: skip
+        item = _pack(
+            state,
+            action,
+            reward,
+            next_state,
+            done,
+            is_intervention,
+            policy_action,
+            guide_action=guide_action,
+            is_labelled=is_labelled,
+        )
         self._write({k: self._check(k, v, batched=False)[None] for k, v in item.items()})
 
     def add_batch(
-        self, state, action, reward, next_state, done, is_intervention, policy_action,
-        guide_action=None, is_labelled=None,
-    ) -> None:  # fmt: skip
+        self,
+        state,
+        action,
+        reward,
+        next_state,
+        done,
+        is_intervention,
+        policy_action,
+        guide_action=None,
+        is_labelled=None,
+    ) -> None:
         """Store n transitions at once (arrays with a leading n axis), e.g. a whole episode."""
-        batch = _pack(state, action, reward, next_state, done, is_intervention, policy_action,
-                      guide_action, is_labelled)  # fmt: skip
+        batch = _pack(
+            state,
+            action,
+            reward,
+            next_state,
+            done,
+            is_intervention,
+            policy_action,
+            guide_action=guide_action,
+            is_labelled=is_labelled,
+        )
         batch = {k: self._check(k, v, batched=True) for k, v in batch.items()}
         lengths = {len(v) for v in batch.values()}
         if len(lengths) != 1:
