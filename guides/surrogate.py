@@ -74,8 +74,16 @@ class SurrogateConfig:
     the noise), so that fine-tuning's supervised term learns in every state the agent drives
     into (DAgger's labels), not only in the takeovers. A script can; a person labels only what
     they drive."""
+    perturbation_rate: float = 0.0
+    """Demonstrations only: the chance per step of starting a perturbation - a constant action
+    drawn uniformly in [-1, 1] and driven for ``perturbation_steps`` steps while the label stays
+    the expert's action - so that the demonstrations also show how the expert recovers from
+    states its own driving never enters (early entries, stops in the box), where a clone's
+    mistakes take it (DART and ChauffeurNet's perturbations, correlated over time). 0 - off."""
+    perturbation_steps: int = 10
+    """How long a perturbation lasts [steps of 0.2 s]."""
     seed: int = 0
-    """Seed of the noise and fatigue draws."""
+    """Seed of the noise, fatigue and perturbation draws."""
 
 
 class SurrogateHuman:
@@ -113,10 +121,17 @@ class SurrogateHuman:
         self._pending: tuple[int, str] | None = None  # (steps until control, reason)
         self._held = 0
         self._in_control_reason: str | None = None
+        self._perturbation: tuple[np.ndarray, int] | None = None  # (action, steps left)
 
     @property
     def settings(self) -> dict:
-        return {"label_every_step": True} if self.config.label_every_step else {}
+        c, settings = self.config, {}
+        if c.label_every_step:
+            settings["label_every_step"] = True
+        if c.perturbation_rate > 0:
+            settings["perturbation_rate"] = c.perturbation_rate
+            settings["perturbation_steps"] = c.perturbation_steps
+        return settings
 
     def notice(self, text: str) -> None:
         pass
@@ -145,7 +160,7 @@ class SurrogateHuman:
     def __call__(self, env, agent_action: np.ndarray | None) -> GuideDecision:
         expert_action = self.expert(env)
         if agent_action is None:
-            return self._drive(expert_action, "demonstration")
+            return self._demonstrate(expert_action)
         c = self.config
         if self._in_control_reason is not None:
             self._held += 1
@@ -173,6 +188,19 @@ class SurrogateHuman:
                 return self._drive(expert_action, reason)
             self._pending = (steps - 1, reason)
         return self._leave(expert_action)
+
+    def _demonstrate(self, expert_action: np.ndarray) -> GuideDecision:
+        """A demonstration step: the expert's, or a perturbation's, action; labelled by the expert."""
+        c = self.config
+        if self._perturbation is None and c.perturbation_rate > 0:
+            if self.rng.uniform() < c.perturbation_rate:
+                action = self.rng.uniform(-1.0, 1.0, size=expert_action.shape)
+                self._perturbation = (action.astype(np.float32), c.perturbation_steps)
+        if self._perturbation is not None:
+            action, left = self._perturbation
+            self._perturbation = (action, left - 1) if left > 1 else None
+            return GuideDecision(True, action, "perturbation", expert_action)
+        return self._drive(expert_action, "demonstration")
 
     def _drive(self, expert_action: np.ndarray, reason: str) -> GuideDecision:
         """The surrogate drives: its expert's action with its noise, labelled without it."""

@@ -76,6 +76,30 @@ def test_a_surrogate_that_labels_every_step_says_what_its_expert_would_do(overta
     assert labelling.settings == {"label_every_step": True} and silent.settings == {}
 
 
+def test_perturbed_demonstrations_drive_a_held_action_and_keep_the_experts_label(overtake):
+    config = SurrogateConfig(action_noise=0.0, perturbation_rate=0.2, perturbation_steps=4)
+    guide = SurrogateHuman("overtake", config)
+    expert = OvertakeExpert(perception=guide.expert.perception)
+    decisions = []
+    for _ in range(60):
+        wanted = np.asarray(expert(overtake), np.float32)
+        decision = guide(overtake, None)
+        np.testing.assert_allclose(decision.label, wanted, atol=1e-6)  # the label is the expert's
+        assert decision.takeover
+        decisions.append(decision)
+        overtake.step(decision.action)
+    reasons = [d.reason for d in decisions]
+    assert "perturbation" in reasons and "demonstration" in reasons
+    first = reasons.index("perturbation")
+    held = [d.action for d in decisions[first : first + 4]]
+    assert reasons[first : first + 4] == ["perturbation"] * 4
+    assert all(np.array_equal(a, held[0]) for a in held)  # one action, held for its steps
+    assert not np.allclose(held[0], decisions[first].label, atol=0.05)
+    assert guide.settings == {"perturbation_rate": 0.2, "perturbation_steps": 4}
+    plain = SurrogateHuman("overtake", SurrogateConfig(action_noise=0.0))
+    assert all(plain(overtake, None).reason == "demonstration" for _ in range(30))
+
+
 @pytest.mark.parametrize("bias", [0.25, -0.25])
 def test_a_lane_change_is_not_danger_but_drifting_off_the_road_is(bias):
     """An agent a quarter off the expert's steering (within the disagreement rule) changes lane
