@@ -47,6 +47,7 @@ from pipeline.offline_data import (
     transitions_from_frames,
 )
 from pipeline.protocol import check_training_seed, checkpoint_folder, policy_options
+from pipeline.refit import LabelStore, RefitConfig, refit
 from pipeline.replay import ReplayBuffer
 from pipeline.rollout import run_episode
 from pipeline.session import guide_of, make_training_env, write_card
@@ -192,6 +193,9 @@ class FinetuneConfig:
     """The other TD3 hyperparameters (Table I); ``td3.actor_lr`` is replaced by ``actor_lr``."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     """The surrogate human's intervention rule."""
+    refit: RefitConfig = field(default_factory=RefitConfig)
+    """Guided methods - every ``refit.every`` guided episodes, clone the actor again on the
+    demonstrations and every step the guide labelled so far (``pipeline.refit``; 0 - never)."""
 
 
 def unguided_tail(config: FinetuneConfig) -> int:
@@ -284,18 +288,25 @@ def finetune(config: FinetuneConfig) -> dict:
     buffer = make_buffer(config, method, learner)
     rng = np.random.default_rng(config.seed)
     penalty = config.penalty if method.guidance else None
+    labels = LabelStore() if config.refit.every else None
+    demos = None
+    if method.demonstrations or config.human_replay or labels is not None:
+        demos = preloaded_demonstrations(config, method)
+        if labels is not None:
+            labels.add(demos)
     start = Progress()
     if config.resume:
-        start = _resume(config, learner, buffer, penalty, run_id, rng)
+        start = _resume(config, learner, buffer, penalty, run_id, rng, labels)
     if method.demonstrations or config.human_replay:
-        add_to_buffer(buffer, preloaded_demonstrations(config, method), None)
+        add_to_buffer(buffer, demos, None)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
-    timing = {"drive_s": 0.0, "learn_s": 0.0}
+    timing = {"drive_s": 0.0, "learn_s": 0.0, "refit_s": 0.0}
     with Session(config, method, run_id) as session:
-        progress = OnlineLoop(config, method, session, learner, buffer, rng, timing).run(start)
+        loop = OnlineLoop(config, method, session, learner, buffer, rng, timing, labels)
+        progress = loop.run(start)
     _save(out, learner, progress, rng, config.snapshots)
-    result = _summarize(out, config, timing, session.guide)
+    result = _summarize(out, config, timing, session.guide, progress.refits)
     (out / "run.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
 
@@ -315,6 +326,10 @@ def checked_config(config: FinetuneConfig) -> tuple[FinetuneConfig, Method]:
     if config.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {config.episodes}")
     method = METHODS[config.method]
+    if config.refit.every < 0 or config.refit.steps < 1:
+        raise ValueError("--refit.every must be >= 0 and --refit.steps >= 1")
+    if config.refit.every and not method.guidance:
+        raise ValueError(f"--refit.every needs a guide's labels; {config.method} has no guide")
     check_training_seed(episode_seed(config.seed, 0), config.episodes)
     dataset = config.dataset or default_dataset(config)
     return replace(config, dataset=dataset, human_replay=replays_humans(config, method)), method
@@ -382,6 +397,7 @@ class Progress:
 
     episodes: int = 0
     steps: int = 0
+    refits: int = 0
 
 
 class Session:
@@ -423,9 +439,10 @@ class OnlineLoop:
     appended to the dataset, stored in the replay and learned from; rows, TensorBoard and
     checkpoints on the way."""
 
-    def __init__(self, config, method, session, learner, buffer, rng, timing) -> None:
+    def __init__(self, config, method, session, learner, buffer, rng, timing, labels) -> None:
         self.config, self.method, self.session = config, method, session
         self.learner, self.buffer, self.rng, self.timing = learner, buffer, rng, timing
+        self.labels = labels
         self.penalty = config.penalty if method.guidance else None
         self.tail_start = config.episodes - unguided_tail(config)
         self.agent = PolicyAgent(learner.actor, noise_std=learner.config.exploration_noise, rng=rng)
@@ -442,6 +459,8 @@ class OnlineLoop:
             total=config.episodes,
             desc=f"finetune {config.method} on {config.scenario}",
         )
+        if progress.refits < self.refits_due(progress.episodes):  # killed between refit and save
+            progress = self.refit(progress)
         try:
             for episode in bar:
                 progress = self.episode(episode, progress, bar)
@@ -474,7 +493,9 @@ class OnlineLoop:
         )
         kill_point("episode_journaled")
         add_to_buffer(self.buffer, data, self.penalty)
-        progress = Progress(episode + 1, progress.steps + len(frames))
+        if self.labels is not None and guide is not None:
+            self.labels.add(data)
+        progress = Progress(episode + 1, progress.steps + len(frames), progress.refits)
         updates = len(frames) * config.updates_per_step
         if guide is not None:
             guide.notice(f"learning: {updates} updates ...")
@@ -487,8 +508,30 @@ class OnlineLoop:
         _log_to_board(self.session.board, episode, row, losses)
         self.recent = (self.recent + [summary.success])[-20:]
         bar.set_postfix(success=f"{np.mean(self.recent):.0%}", guided=guide is not None)
-        if (episode + 1) % config.checkpoint_every == 0:
+        if progress.refits < self.refits_due(progress.episodes):
+            if guide is not None:
+                guide.notice("learning: cloning the actor on every label so far ...")
+            progress = self.refit(progress)
+        elif (episode + 1) % config.checkpoint_every == 0:
             _save(Path(config.out), learner, progress, self.rng, config.snapshots)
+        return progress
+
+    def refits_due(self, episodes: int) -> int:
+        """Refits owed after ``episodes`` episodes: one per ``refit.every`` guided episodes."""
+        every = self.config.refit.every
+        return min(episodes, self.tail_start) // every if every else 0
+
+    def refit(self, progress: Progress) -> Progress:
+        """Clone the actor on every label so far (``pipeline.refit``), then checkpoint."""
+        config = self.config
+        t0 = time.perf_counter()
+        seed = 1000 * config.seed + progress.refits
+        result = refit(self.learner, self.labels.transitions(), config.refit, seed)
+        self.timing["refit_s"] += time.perf_counter() - t0
+        for key, value in result.items():
+            self.session.board.add_scalar(f"refit/{key}", value, progress.episodes)
+        progress = replace(progress, refits=progress.refits + 1)
+        _save(Path(config.out), self.learner, progress, self.rng, config.snapshots)
         return progress
 
 
@@ -589,6 +632,7 @@ def _save(out: Path, learner: TD3Learner, progress: Progress, rng, snapshot: boo
         "stage": "finetune",
         "episodes": progress.episodes,
         "steps": progress.steps,
+        "refits": progress.refits,
         "learner": learner.state_dict(),
         "rng": rng.bit_generator.state,
     }
@@ -608,7 +652,7 @@ def _save(out: Path, learner: TD3Learner, progress: Progress, rng, snapshot: boo
         partial.rename(kept)
 
 
-def _resume(config, learner, buffer, penalty, run_id, rng) -> Progress:
+def _resume(config, learner, buffer, penalty, run_id, rng, labels) -> Progress:
     """Continue the run in ``out``: from its last checkpoint if it has one, else from the
     initial policy; either way the run's episodes already in the dataset refill the replay and
     the count goes on after the last of them. A run that never started starts."""
@@ -626,12 +670,16 @@ def _resume(config, learner, buffer, penalty, run_id, rng) -> Progress:
     if ours:
         mask = np.isin(data.episode_index, sorted(s["index"] for s in ours))
         add_to_buffer(buffer, data.select(mask), penalty)
+        if labels is not None:
+            guided = [s["index"] for s in ours if s["guide"] != "none"]
+            labels.add(data.select(np.isin(data.episode_index, guided)))
         steps = int(mask.sum())
     # episodes driven after the checkpoint are in the dataset and the buffer: keep counting
     checkpointed = state["episodes"] if state is not None else 0
     done = max([checkpointed, *[s["run_episode"] + 1 for s in ours]])
     _repair_rows(out / "episodes.csv", ours, data, done, penalty)
-    return Progress(done, steps)
+    refits = int(state.get("refits", 0)) if state is not None else 0
+    return Progress(done, steps, refits)
 
 
 def _flush_journal(config: FinetuneConfig) -> None:
@@ -684,7 +732,7 @@ def _repair_rows(path: Path, ours: list[dict], data, done: int, penalty) -> None
         _append_row(path, row)
 
 
-def _summarize(out: Path, config: FinetuneConfig, timing: dict, guide) -> dict:
+def _summarize(out: Path, config: FinetuneConfig, timing: dict, guide, refits: int) -> dict:
     with (out / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
     unguided = [r for r in rows if r["guided"] == "False"]
@@ -714,6 +762,9 @@ def _summarize(out: Path, config: FinetuneConfig, timing: dict, guide) -> dict:
         "interventions_total": int(sum(int(r["interventions"]) for r in rows)),
         "drive_seconds": timing["drive_s"],
         "learn_seconds": timing["learn_s"],
+        "refits": refits,
+        "refit_every": config.refit.every,
+        "refit_seconds": timing["refit_s"],
         "checkpoint": str(out / CHECKPOINT),
     }
 

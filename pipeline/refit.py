@@ -1,0 +1,99 @@
+"""Refits inside fine-tuning: the actor cloned again on every label the run has gathered.
+
+Every ``every`` guided episodes the actor is fitted by behaviour cloning (Eq. 5 on the guide's
+labels, ``Transitions.guide_action``) to the demonstrations plus every step a guide labelled in
+the run so far - DAgger's round (Ross et al., 2011) inside the online stage, starting from the
+current actor. One TD3 update per step moves the actor by a small, decaying step on a batch
+that is mostly unlabelled; a refit fits the labels of the states the actor drives into.
+The critics are untouched; the target actor is reset to the refitted one, and the actor's
+Adam moments are cleared (they belong to the weights before).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from pipeline.offline_data import Transitions
+from pipeline.pretrain import BC_LR
+from policies.augment import random_shift
+
+
+@dataclass
+class RefitConfig:
+    """When and how hard the actor is cloned again on the run's labels."""
+
+    every: int = 0
+    """Guided episodes between refits (0 - never: Algorithm 1's online stage as written)."""
+    steps: int = 4000
+    """Behaviour-cloning steps per refit (batch ``batch_size``)."""
+    lr: float | None = None
+    """Adam learning rate of a refit (default - behaviour cloning's, ``pipeline.pretrain.BC_LR``)."""
+    batch_size: int = 128
+    """Labelled samples per step."""
+    shift: int = 4
+    """Random translation of pixel states by up to this many pixels (pretraining's; objects -
+    none)."""
+
+
+class LabelStore:
+    """The labelled states a refit clones: the demonstrations, then each labelled step of the
+    run (the guide's takeovers; with ``label_every_step``, every guided step)."""
+
+    def __init__(self) -> None:
+        self._parts: list[Transitions] = []
+
+    def add(self, data: Transitions) -> None:
+        labelled = data.select(data.is_labelled.astype(bool))
+        if len(labelled):
+            self._parts.append(labelled)
+
+    def __len__(self) -> int:
+        return sum(len(part) for part in self._parts)
+
+    def transitions(self) -> Transitions:
+        if not self._parts:
+            raise ValueError("no labelled states to refit the actor on")
+        if len(self._parts) > 1:  # concatenate once, keep one part
+            self._parts = [
+                Transitions(
+                    **{
+                        f.name: np.concatenate([getattr(p, f.name) for p in self._parts])
+                        for f in fields(Transitions)
+                    }
+                )
+            ]
+        return self._parts[0]
+
+
+def refit(learner, labels: Transitions, config: RefitConfig, seed: int) -> dict:
+    """Fit ``learner.actor`` to ``labels`` for ``config.steps`` steps; the target actor follows
+    and the actor optimizer's moments are cleared. Returns the mean loss of the last tenth of
+    the steps (``refit_loss``) and the labelled samples (``refit_samples``)."""
+    actor = learner.actor
+    device = next(actor.parameters()).device
+    lr = BC_LR[actor.config.kind] if config.lr is None else config.lr
+    optimizer = torch.optim.Adam(actor.parameters(), lr=lr)
+    rng = np.random.default_rng(seed)
+    shifts = torch.Generator().manual_seed(seed)
+    tail = max(1, config.steps // 10)
+    losses = []
+    actor.train()
+    for _ in range(config.steps):
+        rows = rng.integers(0, len(labels), size=config.batch_size)
+        inputs = actor.prepare(torch.from_numpy(labels.state[rows]))
+        if actor.config.observation == "frames":
+            inputs = random_shift(inputs, config.shift, shifts)
+        prediction = actor.forward_prepared(inputs.to(device))
+        target = torch.from_numpy(labels.guide_action[rows]).to(device)
+        loss = torch.mean((prediction - target) ** 2)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    actor.eval()
+    learner.actor_target.load_state_dict(actor.state_dict())
+    learner.actor_optimizer.state.clear()
+    return {"refit_loss": float(np.mean(losses[-tail:])), "refit_samples": len(labels)}
