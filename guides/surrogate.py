@@ -190,7 +190,7 @@ class SurrogateHuman:
         return self._leave(expert_action)
 
     def _demonstrate(self, expert_action: np.ndarray) -> GuideDecision:
-        """A demonstration step: the expert's, or a perturbation's, action; labelled by the expert."""
+        """A demonstration step: the expert's action, or a perturbation's; the expert labels it."""
         c = self.config
         if self._perturbation is None and c.perturbation_rate > 0:
             if self.rng.uniform() < c.perturbation_rate:

@@ -11,9 +11,10 @@ import os
 import signal
 
 ENV = "PTA_RLHG_KILL_AT"
-POINTS = ("episode_journaled", "checkpoint_swap", "dataset_append", "dataset_summaries")
+POINTS = ("episode_journaled", "checkpoint_swap", "dataset_append", "dataset_summaries", "refitted")
 """After an episode is journaled, before its row; between the two renames of a checkpoint swap;
-inside lerobot's append, before ``finalize``; after the append, before the episode summaries."""
+inside lerobot's append, before ``finalize``; after the append, before the episode summaries;
+after a refit of the actor, before its checkpoint."""
 _arrivals: dict[str, int] = {}
 
 

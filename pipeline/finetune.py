@@ -530,6 +530,7 @@ class OnlineLoop:
         self.timing["refit_s"] += time.perf_counter() - t0
         for key, value in result.items():
             self.session.board.add_scalar(f"refit/{key}", value, progress.episodes)
+        kill_point("refitted")
         progress = replace(progress, refits=progress.refits + 1)
         _save(Path(config.out), self.learner, progress, self.rng, config.snapshots)
         return progress

@@ -30,7 +30,7 @@ class RefitConfig:
     steps: int = 4000
     """Behaviour-cloning steps per refit (batch ``batch_size``)."""
     lr: float | None = None
-    """Adam learning rate of a refit (default - behaviour cloning's, ``pipeline.pretrain.BC_LR``)."""
+    """Adam learning rate of a refit (default - ``pipeline.pretrain.BC_LR``, cloning's)."""
     batch_size: int = 128
     """Labelled samples per step."""
     shift: int = 4

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -19,7 +20,9 @@ from pipeline.finetune import METHODS, FinetuneConfig, finetune
 from pipeline.offline_data import load_transitions
 from pipeline.pretrain import PretrainConfig, pretrain
 from pipeline.record import RecordConfig, record
+from pipeline.refit import RefitConfig
 from pipeline.writer import wait_for_writer
+from policies.checkpoint import load_training_state
 from policies.td3 import TD3Config
 
 SMALL = dict(learning_starts=32, random_steps=20, td3=TD3Config(batch_size=16))
@@ -227,6 +230,47 @@ def test_a_surrogate_labelling_every_step_labels_the_guided_episodes_in_the_data
     assert data.is_labelled[guided].all() and not data.is_labelled[unguided].any()
     assert (data.guide_action[guided] != data.action[guided]).any(), "labels, not the actions"
     assert "labelling every step" in (dataset / "README.md").read_text()
+
+
+def test_refits_come_every_k_guided_episodes_and_survive_a_kill_before_their_checkpoint(
+    setup, tmp_path
+):
+    _, demos, inits = setup
+    out = tmp_path / "run"
+    command = [
+        sys.executable,
+        "-m",
+        "pipeline.finetune",
+        f"--init={inits['pta']}",
+        f"--demonstrations={demos}",
+        f"--dataset={tmp_path / 'online'}",
+        f"--out={out}",
+        "--episodes=4",
+        "--unguided_episodes=1",
+        "--refit.every=1",
+        "--refit.steps=5",
+        "--refit.batch_size=8",
+        "--learning_starts=32",
+        "--td3.batch_size=16",
+        "--device=cpu",
+    ]
+    env = {**os.environ, "PTA_RLHG_KILL_AT": "refitted:2"}  # the second refit, before its save
+    killed = subprocess.run(
+        command, env=env, capture_output=True, text=True, start_new_session=True, timeout=600
+    )
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    assert load_training_state(out / "pretrained_model")["refits"] == 1
+    env.pop("PTA_RLHG_KILL_AT")
+    resumed = subprocess.run(
+        [*command, "--resume=true"], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    summary = json.loads((out / "run.json").read_text())
+    assert summary["refits"] == 3 and summary["refit_every"] == 1, "one per guided episode"
+    assert load_training_state(out / "pretrained_model")["refits"] == 3
+    assert [int(r["episode"]) for r in rows(out)] == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="needs a guide"):
+        finetune(FinetuneConfig(method="td3", out=str(tmp_path / "x"), refit=RefitConfig(every=5)))
 
 
 def test_updates_per_step_multiplies_the_gradient_updates_per_episode(setup, tmp_path):
