@@ -113,6 +113,11 @@ def _guide_line(row: dict) -> str:
     settings = row.get("guide_settings") or {}
     if row["surrogate"]:
         labels = ", labelling every step" if settings.get("label_every_step") else ""
+        if settings.get("perturbation_rate"):
+            labels += (
+                f", perturbed: rate {settings['perturbation_rate']}, "
+                f"{settings['perturbation_steps']} steps"
+            )
         return f"surrogate (scripted stand-in, not a person{labels})"
     details = ", ".join(f"{key}={value}" for key, value in sorted(settings.items()))
     return f"{row['guide']} ({details})" if details else row["guide"]
