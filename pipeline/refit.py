@@ -19,6 +19,7 @@ import torch
 from pipeline.offline_data import Transitions
 from pipeline.pretrain import BC_LR
 from policies.augment import random_shift
+from policies.networks import make_actor
 
 
 @dataclass
@@ -36,6 +37,9 @@ class RefitConfig:
     shift: int = 4
     """Random translation of pixel states by up to this many pixels (pretraining's; objects -
     none)."""
+    scratch: bool = False
+    """Start each refit from freshly initialised weights (DAgger's new policy each round), not
+    from the current actor."""
 
 
 class LabelStore:
@@ -74,6 +78,9 @@ def refit(learner, labels: Transitions, config: RefitConfig, seed: int) -> dict:
     the steps (``refit_loss``) and the labelled samples (``refit_samples``)."""
     actor = learner.actor
     device = next(actor.parameters()).device
+    if config.scratch:
+        torch.manual_seed(seed)
+        actor.load_state_dict(make_actor(actor.config).state_dict())
     lr = BC_LR[actor.config.kind] if config.lr is None else config.lr
     optimizer = torch.optim.Adam(actor.parameters(), lr=lr)
     rng = np.random.default_rng(seed)
