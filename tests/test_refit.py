@@ -12,8 +12,8 @@ from policies import PolicyConfig, TD3Config, TD3Learner, TwinCritic, make_actor
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def objects_learner() -> TD3Learner:
-    torch.manual_seed(0)
+def objects_learner(seed: int = 0) -> TD3Learner:
+    torch.manual_seed(seed)
     config = PolicyConfig(
         kind="objects", scenario="left_turn", **policy_options("objects", "left_turn")
     )
@@ -59,6 +59,19 @@ def test_a_refit_pulls_the_actor_to_the_labels_and_ignores_unlabelled_steps():
     ):
         torch.testing.assert_close(online, target)
     assert not learner.actor_optimizer.state, "the moments of the old weights are gone"
+
+
+def test_a_scratch_refit_does_not_depend_on_the_weights_it_starts_from():
+    rng = np.random.default_rng(1)
+    learners = [objects_learner(seed) for seed in (0, 1)]
+    shape = (16, *learners[0].actor.config.state_shape)
+    labels = transitions(rng.normal(0.0, 0.3, size=shape).astype(np.float32), 0.3, labelled=True)
+    config = RefitConfig(steps=5, batch_size=8, scratch=True)
+    for learner in learners:
+        refit(learner, labels, config, seed=7)
+    first, second = (learner.actor.state_dict() for learner in learners)
+    for name in first:
+        torch.testing.assert_close(first[name], second[name])
 
 
 def test_an_empty_label_store_says_so():
