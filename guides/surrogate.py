@@ -75,7 +75,7 @@ class SurrogateConfig:
     into (DAgger's labels), not only in the takeovers. A script can; a person labels only what
     they drive."""
     perturbation_rate: float = 0.0
-    """Demonstrations only: the chance per step of starting a perturbation - a constant action
+    """Demonstrations only - the chance per step of starting a perturbation, a constant action
     drawn uniformly in [-1, 1] and driven for ``perturbation_steps`` steps while the label stays
     the expert's action - so that the demonstrations also show how the expert recovers from
     states its own driving never enters (early entries, stops in the box), where a clone's

@@ -27,7 +27,7 @@ class RefitConfig:
     """When and how hard the actor is cloned again on the run's labels."""
 
     every: int = 0
-    """Guided episodes between refits (0 - never: Algorithm 1's online stage as written)."""
+    """Guided episodes between refits (0 - never, Algorithm 1's online stage as written)."""
     steps: int = 4000
     """Behaviour-cloning steps per refit (batch ``batch_size``)."""
     lr: float | None = None
