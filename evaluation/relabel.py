@@ -27,7 +27,7 @@ takeovers and the held-out variance explained. Test a round's clone with ``evalu
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import draccus
@@ -40,7 +40,12 @@ from guides.base import GuideDecision
 from guides.surrogate import SurrogateHuman
 from pipeline.agent import PolicyAgent
 from pipeline.cli import one_line_errors
-from pipeline.offline_data import Transitions, split_episodes, transitions_from_frames
+from pipeline.offline_data import (
+    Transitions,
+    concatenate,
+    split_episodes,
+    transitions_from_frames,
+)
 from pipeline.pretrain import (
     CHECKPOINT,
     PretrainConfig,
@@ -131,7 +136,7 @@ def relabel(config: RelabelConfig) -> list[dict]:
                 kind=kind, scenario=scenario, action_dim=1, **policy_options(kind, scenario)
             )
         ).to(device)
-        train = _concatenate([train_demos, *labelled, data])
+        train = concatenate([train_demos, *labelled, data])
         bc = PretrainConfig(
             dataset=config.demonstrations,
             policy=kind,
@@ -231,7 +236,7 @@ def _shadowed(env, shadow, actor, number, episodes, observation):
         steps = transitions_from_frames(frames, number * 1000 + k, observation)
         parts.append(steps)
         summaries.append(summary)
-    data = _concatenate(parts)
+    data = concatenate(parts)
     return _labelled(data.state, data.guide_action, data.episode_index), _outcome(summaries)
 
 
@@ -244,7 +249,7 @@ def _guided(env, guide, actor, number, episodes, observation):
         steps = transitions_from_frames(frames, number * 1000 + k, observation)
         parts.append(steps.select(steps.is_intervention))
         summaries.append(summary)
-    return _concatenate(parts), _outcome(summaries)
+    return concatenate(parts), _outcome(summaries)
 
 
 def _outcome(summaries: list[EpisodeSummary]) -> dict:
@@ -275,12 +280,6 @@ def _labelled(state: np.ndarray, action: np.ndarray, episode_index: np.ndarray) 
         guide_action=np.asarray(action, np.float32).reshape(n, -1),
         is_labelled=np.ones(n, bool),
         episode_index=np.asarray(episode_index, np.int64),
-    )
-
-
-def _concatenate(parts: list[Transitions]) -> Transitions:
-    return Transitions(
-        **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Transitions)}
     )
 
 

@@ -288,16 +288,17 @@ def finetune(config: FinetuneConfig) -> dict:
     buffer = make_buffer(config, method, learner)
     rng = np.random.default_rng(config.seed)
     penalty = config.penalty if method.guidance else None
+    replays_demos = method.demonstrations or config.human_replay
     labels = LabelStore() if config.refit.every else None
     demos = None
-    if method.demonstrations or config.human_replay or labels is not None:
+    if replays_demos or labels is not None:
         demos = preloaded_demonstrations(config, method)
-        if labels is not None:
-            labels.add(demos)
+    if labels is not None:
+        labels.add(demos)
     start = Progress()
     if config.resume:
         start = _resume(config, learner, buffer, penalty, run_id, rng, labels)
-    if method.demonstrations or config.human_replay:
+    if replays_demos:
         add_to_buffer(buffer, demos, None)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")

@@ -70,6 +70,13 @@ class Transitions:
         return self.is_intervention & (~previous | starts)
 
 
+def concatenate(parts: list[Transitions]) -> Transitions:
+    """The rows of ``parts``, one after another."""
+    return Transitions(
+        **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Transitions)}
+    )
+
+
 def shaped_reward(transitions: Transitions, penalty: float) -> np.ndarray:
     """Eq. 16: ``r_t - r_penalty`` on the first step of each intervention, ``r_t`` elsewhere."""
     return transitions.reward - np.float32(penalty) * transitions.intervention_onsets()

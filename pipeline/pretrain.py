@@ -193,10 +193,25 @@ def explained_variance(mse: float, data: Transitions) -> float | None:
     return 1.0 - mse / variance if variance > 0 else None
 
 
+def bc_step(actor, optimizer, data: Transitions, rows, shift: int, shifts) -> float:
+    """One Adam step of Eq. 5 on ``data``'s ``rows`` (pixel states shifted by up to ``shift``
+    pixels, drawn from the generator ``shifts``); returns the batch's loss."""
+    device = next(actor.parameters()).device
+    inputs = actor.prepare(torch.from_numpy(data.state[rows]))
+    if actor.config.observation == "frames":
+        inputs = random_shift(inputs, shift, shifts)
+    prediction = actor.forward_prepared(inputs.to(device))
+    target = torch.from_numpy(data.guide_action[rows]).to(device)
+    loss = torch.mean((prediction - target) ** 2)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.item()
+
+
 def fit_bc(actor, train: Transitions, val: Transitions, config: PretrainConfig, out, desc) -> dict:
     """Eq. 5 by Adam on batches (frames randomly shifted), validated every ``log_every`` steps;
     keeps the best validation weights if asked. Writes ``train_log.csv`` and TensorBoard curves."""
-    device = next(actor.parameters()).device
     lr = BC_LR[actor.config.kind] if config.lr is None else config.lr
     optimizer = torch.optim.Adam(actor.parameters(), lr=lr)
     rng = np.random.default_rng(config.seed)
@@ -207,16 +222,8 @@ def fit_bc(actor, train: Transitions, val: Transitions, config: PretrainConfig, 
     bar = tqdm(range(1, config.steps + 1), desc=desc)
     for step in bar:
         rows = rng.integers(0, len(train), size=config.batch_size)
-        inputs = actor.prepare(torch.from_numpy(train.state[rows]))
-        if actor.config.observation == "frames":
-            inputs = random_shift(inputs, config.shift, shifts)
-        prediction = actor.forward_prepared(inputs.to(device))
-        target = torch.from_numpy(train.guide_action[rows]).to(device)
-        loss = torch.mean((prediction - target) ** 2)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        board.add_scalar("bc/train_loss", loss.item(), step)
+        loss = bc_step(actor, optimizer, train, rows, config.shift, shifts)
+        board.add_scalar("bc/train_loss", loss, step)
         if step % config.log_every == 0 or step == config.steps:
             actor.eval()
             val_loss = validation_loss(actor, val, 512)
@@ -225,8 +232,8 @@ def fit_bc(actor, train: Transitions, val: Transitions, config: PretrainConfig, 
             if val_loss < best_loss:
                 best_loss, best_step = val_loss, step
                 best_weights = {k: v.clone() for k, v in actor.state_dict().items()}
-            curve.append({"step": step, "train_loss": loss.item(), "validation_loss": val_loss})
-            bar.set_postfix(train=f"{loss.item():.4f}", val=f"{val_loss:.4f}")
+            curve.append({"step": step, "train_loss": loss, "validation_loss": val_loss})
+            bar.set_postfix(train=f"{loss:.4f}", val=f"{val_loss:.4f}")
     board.close()
     with (out / "train_log.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=["step", "train_loss", "validation_loss"])

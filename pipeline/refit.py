@@ -11,14 +11,13 @@ Adam moments are cleared (they belong to the weights before).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from pipeline.offline_data import Transitions
-from pipeline.pretrain import BC_LR
-from policies.augment import random_shift
+from pipeline.offline_data import Transitions, concatenate
+from pipeline.pretrain import BC_LR, bc_step
 from policies.networks import make_actor
 
 
@@ -61,14 +60,7 @@ class LabelStore:
         if not self._parts:
             raise ValueError("no labelled states to refit the actor on")
         if len(self._parts) > 1:  # concatenate once, keep one part
-            self._parts = [
-                Transitions(
-                    **{
-                        f.name: np.concatenate([getattr(p, f.name) for p in self._parts])
-                        for f in fields(Transitions)
-                    }
-                )
-            ]
+            self._parts = [concatenate(self._parts)]
         return self._parts[0]
 
 
@@ -77,7 +69,6 @@ def refit(learner, labels: Transitions, config: RefitConfig, seed: int) -> dict:
     and the actor optimizer's moments are cleared. Returns the mean loss of the last tenth of
     the steps (``refit_loss``) and the labelled samples (``refit_samples``)."""
     actor = learner.actor
-    device = next(actor.parameters()).device
     if config.scratch:
         torch.manual_seed(seed)
         actor.load_state_dict(make_actor(actor.config).state_dict())
@@ -90,16 +81,7 @@ def refit(learner, labels: Transitions, config: RefitConfig, seed: int) -> dict:
     actor.train()
     for _ in range(config.steps):
         rows = rng.integers(0, len(labels), size=config.batch_size)
-        inputs = actor.prepare(torch.from_numpy(labels.state[rows]))
-        if actor.config.observation == "frames":
-            inputs = random_shift(inputs, config.shift, shifts)
-        prediction = actor.forward_prepared(inputs.to(device))
-        target = torch.from_numpy(labels.guide_action[rows]).to(device)
-        loss = torch.mean((prediction - target) ** 2)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        losses.append(loss.item())
+        losses.append(bc_step(actor, optimizer, labels, rows, config.shift, shifts))
     actor.eval()
     learner.actor_target.load_state_dict(actor.state_dict())
     learner.actor_optimizer.state.clear()
