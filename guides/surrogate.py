@@ -110,6 +110,14 @@ class SurrogateHuman:
             raise ValueError(
                 f"style must be auto, standard or (on the left turn) cautious, got {style!r}"
             )
+        if not 0.0 <= self.config.perturbation_rate <= 1.0:
+            raise ValueError(
+                f"perturbation_rate must be in [0, 1], got {self.config.perturbation_rate}"
+            )
+        if self.config.perturbation_steps < 1:
+            raise ValueError(
+                f"perturbation_steps must be at least 1, got {self.config.perturbation_steps}"
+            )
         self.expert = make_expert(scenario, perception=perception, **STYLES[style])
         self.rng = np.random.default_rng(self.config.seed)
         self.reset(0)

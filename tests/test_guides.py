@@ -330,3 +330,10 @@ def test_the_surrogates_expert_decides_from_the_configured_perception():
     assert SurrogateHuman("overtake").expert.perception == "camera"
     with pytest.raises(ValueError, match="perception must be one of"):
         SurrogateHuman("left_turn", SurrogateConfig(perception="lidar"))
+
+
+def test_perturbations_outside_their_range_are_refused_in_one_line():
+    with pytest.raises(ValueError, match=r"perturbation_rate must be in \[0, 1\], got 1.5"):
+        SurrogateHuman("left_turn", SurrogateConfig(perturbation_rate=1.5))
+    with pytest.raises(ValueError, match="perturbation_steps must be at least 1, got 0"):
+        SurrogateHuman("left_turn", SurrogateConfig(perturbation_rate=0.1, perturbation_steps=0))
