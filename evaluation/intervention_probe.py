@@ -14,9 +14,9 @@ the one kept at each checkpoint (``snapshots/episode-NNNN``), and draws the curv
 A fine-tuning run counts its interventions on a new episode each time (reset seed
 ``1000 * (seed + 1) + k``), so a window's mean mixes the policy's progress with how hard those
 episodes were. The probe drives every checkpoint through one fixed set of episodes (unseen reset
-seeds, training density) under the surrogate, as fine-tuning does (the agent's exploration noise,
-the surrogate's rule, both seeded alike for every checkpoint) but without learning, and counts
-the interventions by reason. Surrogate only: the numbers are a scripted stand-in's, not a
+seeds, training density) under the surrogate's rule, as fine-tuning does but without learning
+and, by default, without the agent's exploration noise (the policy as tested), and counts the
+interventions by reason. Surrogate only: the numbers are a scripted stand-in's, not a
 person's.
 """
 
@@ -44,7 +44,6 @@ from pipeline.protocol import checkpoint_folder, evaluation_seeds
 from pipeline.rollout import run_episode
 from policies.checkpoint import load_policy
 from policies.device import resolve_device
-from policies.td3 import TD3Config
 from scenarios import ENV_IDS
 
 PROBE_SEED = 90
@@ -60,8 +59,10 @@ class ProbeConfig:
     (instead of ``checkpoints``)."""
     episodes: int = 40
     """Episodes per checkpoint (the same reset seeds for each)."""
-    exploration_noise: float = TD3Config.exploration_noise
-    """Std of the agent's action noise, as while fine-tuning (0 - the deterministic policy)."""
+    exploration_noise: float = 0.0
+    """Std of the agent's action noise (0 - the deterministic policy, as tested; fine-tuning
+    drives with ``--td3.exploration_noise``, 0.1). The noise is the same at every checkpoint and,
+    under a good clone, sets off most of the danger takeovers, hiding what the policy learnt."""
     density: float = 1.0
     """Traffic density (fine-tuning's)."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
