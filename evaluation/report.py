@@ -91,6 +91,10 @@ class Run:
     labels_every_step: bool = False
     """The surrogate labelled every step of the guided episodes, not only its takeovers."""
     final_window: int = 0
+    danger_only: bool = False
+    """The surrogate took over only in danger."""
+    refit_every: int = 0
+    """Guided episodes between the run's refits (0 - none)."""
     tests: list[dict] = field(default_factory=list)
     """metrics.json contents of every evaluation of this run."""
     probe: list[dict] = field(default_factory=list)
@@ -116,6 +120,8 @@ def discover(root: Path) -> list[Run]:
             rows,
             bool(info.get("labels_every_step", False)),
             int(info.get("final_window", 0)),
+            bool(info.get("danger_only", False)),
+            int(info.get("refit_every", 0)),
             probe=json.loads(curve.read_text())["results"] if curve.exists() else [],
         )
     for path in sorted(root.rglob("train_log.csv")):
@@ -512,6 +518,8 @@ def report(config: ReportConfig) -> Path:
     for run in sorted(runs, key=lambda r: (r.scenario, rank.get(r.method, 99), r.method, r.seed)):
         if run.episodes:
             labels = "; labels every step" if run.labels_every_step else ""
+            labels += "; takes over only in danger" if run.danger_only else ""
+            labels += f"; actor re-cloned every {run.refit_every}" if run.refit_every else ""
             guide = (
                 f"surrogate human (a scripted stand-in, not a person{labels})"
                 if run.surrogate

@@ -71,16 +71,22 @@ class Profile:
     object_scenarios: tuple[str, ...] = ()
     """Scenarios whose policies read the object-level state: TEBC and every RL method on the
     object-level actor (``--policy=objects``, ``--observation=objects``) instead of the frames."""
-    labels_every_step: tuple[str, ...] = ()
-    """Scenarios whose surrogate labels every step of the guided fine-tuning episodes
-    (``--surrogate.label_every_step=true``), so that the supervised term teaches the actor in
-    the states it drives into: labels a script gives, a person only where they drive."""
+    guided_options: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    """Per scenario, ``pipeline.finetune`` options added to its guided runs (the surrogate's
+    rule, refits, updates per step: what a scenario's recipe needs beyond the defaults)."""
+    finetune_threads: dict[str, int] = field(default_factory=dict)
+    """Per scenario, the torch threads (and Ray CPUs) of each fine-tuning run (default 1)."""
     probe_episodes: int = 40
     """Episodes of the intervention probe driven by each guided run's initial actor and
     snapshots, for Fig. 7's curve (0 - no probe)."""
+    probed: tuple[str, ...] | None = None
+    """Scenarios whose guided runs are probed (None - all)."""
 
     def observation(self, scenario: str) -> str:
         return "objects" if scenario in self.object_scenarios else "frames"
+
+    def probes(self, scenario: str) -> bool:
+        return self.probe_episodes > 0 and (self.probed is None or scenario in self.probed)
 
     def traffic_options(self, scenario: str, stage: str) -> list[str]:
         """The training-traffic options of ``stage`` (record or finetune) for ``scenario``."""
@@ -92,6 +98,21 @@ class Profile:
         return options
 
 
+LEFT_TURN_RECIPE = (
+    "--surrogate.label_every_step=true",
+    "--surrogate.danger_only=true",
+    "--refit.every=50",
+    "--refit.steps=12000",
+    "--refit.scratch=true",
+    "--updates_per_step=0.25",
+    "--unguided_episodes=0",
+)
+"""The demo's guided fine-tuning on the left turn: the surrogate takes over only in danger and
+labels every step, so the agent drives into its own mistakes, labelled; every 50 episodes the
+actor is cloned afresh on the demonstrations and every label (DAgger's fit); a quarter of TD3's
+updates and no unguided tail, whose updates changed nothing measurable here
+(docs/experiments.md, sessions 18-20)."""
+
 PROFILES = {
     "paper": Profile(demos=20, bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=3),
@@ -100,7 +121,9 @@ PROFILES = {
     "demo": Profile(demos=100, bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
                     baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5,
-                    object_scenarios=("overtake", "left_turn"), probe_episodes=120),
+                    object_scenarios=("overtake", "left_turn"), probe_episodes=120,
+                    probed=("overtake",), guided_options={"left_turn": LEFT_TURN_RECIPE},
+                    finetune_threads={"left_turn": 2}),
 }  # fmt: skip
 """``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
 end-to-end pipeline on Overtake (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn)
@@ -161,6 +184,8 @@ class Trial:
     """Fine-tuning - continue from the checkpoint instead of starting again."""
     clears: list[Path] = field(default_factory=list)
     """What a fresh (not resumed) run deletes first (default - ``folder``)."""
+    cpus: int = 1
+    """CPUs the stage uses (its torch threads); Ray reserves them, at most the cluster's."""
 
     @property
     def done(self) -> bool:
@@ -232,7 +257,7 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
                 trial = _rl_trial(profile, scenario, method, seed, root, datasets, device)
                 trials.append(trial)
                 tested.append((trial.name, trial.folder))
-                if METHODS[method].guidance and profile.probe_episodes > 0:
+                if METHODS[method].guidance and profile.probes(scenario):
                     trials.append(_probe_trial(profile, trial, device))
         trials += [
             trial
@@ -277,6 +302,7 @@ def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Tria
 
 def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
     folder = root / scenario / f"{method}-s{seed}"
+    threads = profile.finetune_threads.get(scenario, 1)
     command = PYTHON + [
         "pipeline.finetune",
         f"--scenario={scenario}",
@@ -287,18 +313,18 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
         f"--episodes={profile.episodes}",
         f"--seed={seed}",
         f"--out={folder}",
-        "--threads=1",
+        f"--threads={threads}",
         f"--device={device}",
         *profile.traffic_options(scenario, "finetune"),
     ]
-    if scenario in profile.labels_every_step and METHODS[method].guidance:
-        command.append("--surrogate.label_every_step=true")
+    if METHODS[method].guidance:
+        command += profile.guided_options.get(scenario, ())
     needs = [f"{scenario}/record"]
     if method in PRETRAINED_BY:
         command.append(f"--init={root / scenario / PRETRAINED_BY[method]}")
         needs.append(f"{scenario}/{PRETRAINED_BY[method]}")
     name = f"{scenario}/{method}-s{seed}"
-    return Trial(name, folder, command, needs, resumable=True)
+    return Trial(name, folder, command, needs, resumable=True, cpus=threads)
 
 
 def _probe_trial(profile: Profile, run: Trial, device: str) -> Trial:
@@ -375,7 +401,7 @@ def run_trial(trial: Trial, log_root: Path) -> dict:
             shutil.rmtree(path, ignore_errors=True)
     log = log_root / f"{trial.name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": str(trial.cpus)}
     env.setdefault("XDG_RUNTIME_DIR", "/tmp")
     start = time.time()
     with log.open("a") as f:
@@ -410,13 +436,15 @@ def study(config: StudyConfig) -> dict:
         ignore_reinit_error=True,
     )
     remote = ray.remote(num_cpus=1, max_retries=0)(_remote_trial)
+    cluster_cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
     refs: dict[str, object] = {}
     skipped = [t.name for t in trials if t.done]
     for trial in trials:
         if trial.done:
             continue
         needs = [refs[n] for n in trial.needs if n in refs]
-        refs[trial.name] = remote.remote(trial, root / "logs", *needs)
+        cpus = min(trial.cpus, cluster_cpus)
+        refs[trial.name] = remote.options(num_cpus=cpus).remote(trial, root / "logs", *needs)
     pending = list(refs.values())
     names = {id(ref): name for name, ref in refs.items()}
     finished, failed = [], []

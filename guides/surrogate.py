@@ -59,6 +59,10 @@ class SurrogateConfig:
     """Disagreement - |expert action - agent action| above this counts as disagreeing."""
     disagreement_steps: int = 3
     """Take over after this many consecutive disagreeing steps."""
+    danger_only: bool = False
+    """Take over only in danger (never on disagreement alone) and hand back once calm, so that
+    the agent drives into its own mistakes up to danger; with ``label_every_step`` those are
+    DAgger's states, with a safety driver."""
     reaction_delay: int = 1
     """Steps between noticing and taking control (a person's reaction time, 0.2 s each)."""
     min_hold: int = 5
@@ -136,6 +140,8 @@ class SurrogateHuman:
         c, settings = self.config, {}
         if c.label_every_step:
             settings["label_every_step"] = True
+        if c.danger_only:
+            settings["danger_only"] = True
         if c.perturbation_rate > 0:
             settings["perturbation_rate"] = c.perturbation_rate
             settings["perturbation_steps"] = c.perturbation_steps
@@ -173,7 +179,9 @@ class SurrogateHuman:
         if self._in_control_reason is not None:
             self._held += 1
             calm = not self._danger(env)
-            agrees = abs(float(expert_action[0] - agent_action[0])) < c.disagreement
+            agrees = (
+                c.danger_only or abs(float(expert_action[0] - agent_action[0])) < c.disagreement
+            )
             if self._held >= c.min_hold and calm and agrees:
                 self._in_control_reason = None
             else:
@@ -185,7 +193,7 @@ class SurrogateHuman:
         if self._pending is None:
             if gap > c.danger_disagreement and self._danger(env):
                 self._pending = (c.reaction_delay, "danger")
-            elif self._disagreeing >= c.disagreement_steps:
+            elif not c.danger_only and self._disagreeing >= c.disagreement_steps:
                 self._pending = (c.reaction_delay, "disagreement")
         if self._pending is not None:
             steps, reason = self._pending

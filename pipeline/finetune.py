@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import shutil
 import signal
 import time
@@ -150,9 +151,9 @@ class FinetuneConfig:
     """Steps of uniform random actions before a from-scratch actor drives (not for pretrained)."""
     learning_starts: int = 256
     """Transitions in the buffer before updates start."""
-    updates_per_step: int = 1
+    updates_per_step: float = 1.0
     """Gradient updates per environment step, run after each episode (1 - one per step, as
-    TD3; more trains the networks harder on the same episodes)."""
+    TD3; more trains the networks harder on the same episodes, 0.25 - one per four steps)."""
     checkpoint_every: int = 25
     """Episodes between checkpoints (one is always written at the end)."""
     snapshots: bool = True
@@ -322,8 +323,8 @@ def checked_config(config: FinetuneConfig) -> tuple[FinetuneConfig, Method]:
         raise ValueError(
             f"unknown observation {config.observation!r}; choose one of {list(OBSERVATIONS)}"
         )
-    if config.updates_per_step < 1:
-        raise ValueError(f"--updates_per_step must be at least 1, got {config.updates_per_step}")
+    if not config.updates_per_step > 0:
+        raise ValueError(f"--updates_per_step must be positive, got {config.updates_per_step}")
     if config.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {config.episodes}")
     method = METHODS[config.method]
@@ -496,8 +497,8 @@ class OnlineLoop:
         add_to_buffer(self.buffer, data, self.penalty)
         if self.labels is not None and guide is not None:
             self.labels.add(data)
+        updates = updates_owed(progress.steps, len(frames), config.updates_per_step)
         progress = Progress(episode + 1, progress.steps + len(frames), progress.refits)
-        updates = len(frames) * config.updates_per_step
         if guide is not None:
             guide.notice(f"learning: {updates} updates ...")
         losses = _learn(learner, self.buffer, updates, config.learning_starts)
@@ -574,6 +575,13 @@ def _log_to_board(board: SummaryWriter, episode: int, row: dict, losses: dict) -
     board.add_scalar("episode/success", float(row["success"]), episode)
     for key, value in losses.items():
         board.add_scalar(f"learner/{key}", value, episode)
+
+
+def updates_owed(steps_before: int, steps: int, per_step: float) -> int:
+    """Gradient updates after an episode of ``steps`` that follows ``steps_before``: the whole
+    updates the run owes at ``per_step`` updates per step, minus those it made, so a fractional
+    rate sums exactly over the run."""
+    return math.floor((steps_before + steps) * per_step) - math.floor(steps_before * per_step)
 
 
 def _learn(learner: TD3Learner, buffer: ReplayBuffer, updates: int, learning_starts: int) -> dict:
@@ -755,6 +763,7 @@ def _summarize(out: Path, config: FinetuneConfig, timing: dict, guide, refits: i
         "guide": "none" if guide is None else guide.kind,
         "surrogate": bool(guide is not None and guide.is_surrogate),
         "labels_every_step": bool(guide is not None and guide.settings.get("label_every_step")),
+        "danger_only": bool(guide is not None and guide.settings.get("danger_only")),
         "final_window": len(tail),
         "final_window_guided": not unguided,
         "final_return_mean": mean("return", tail),

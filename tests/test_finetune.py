@@ -273,10 +273,10 @@ def test_refits_come_every_k_guided_episodes_and_survive_a_kill_before_their_che
         finetune(FinetuneConfig(method="td3", out=str(tmp_path / "x"), refit=RefitConfig(every=5)))
 
 
-def test_updates_per_step_multiplies_the_gradient_updates_per_episode(setup, tmp_path):
+def test_updates_per_step_scales_the_gradient_updates_per_episode(setup, tmp_path):
     _, demos, inits = setup
     counts = {}
-    for k in (1, 3):
+    for k in (1, 3, 0.25):
         out = tmp_path / f"utd{k}"
         finetune(
             FinetuneConfig(
@@ -294,6 +294,7 @@ def test_updates_per_step_multiplies_the_gradient_updates_per_episode(setup, tmp
         counts[k] = (int(row["steps"]), int(row["updates"]))
     assert counts[1][0] == counts[3][0], "same seed, same episode"
     assert counts[3][1] == 3 * counts[1][1] == 3 * counts[1][0]
+    assert counts[0.25][1] == counts[1][0] // 4
     with pytest.raises(ValueError, match="updates_per_step"):
         finetune(FinetuneConfig(init=inits["pta"], out=str(tmp_path / "x"), updates_per_step=0))
 

@@ -337,3 +337,35 @@ def test_perturbations_outside_their_range_are_refused_in_one_line():
         SurrogateHuman("left_turn", SurrogateConfig(perturbation_rate=1.5))
     with pytest.raises(ValueError, match="perturbation_steps must be at least 1, got 0"):
         SurrogateHuman("left_turn", SurrogateConfig(perturbation_rate=0.1, perturbation_steps=0))
+
+
+def _takeover_reasons(config: SurrogateConfig, pedal: float, steps: int = 60) -> list[str]:
+    """The surrogate's reasons on a left turn whose agent holds ``pedal`` ('' - the agent's)."""
+    env = gym.make(scenarios.ENV_IDS["left_turn"])
+    env.reset(seed=3)
+    guide = SurrogateHuman("left_turn", config)
+    reasons = []
+    for _ in range(steps):
+        decision = guide(env, np.array([pedal], np.float32))
+        reasons.append(decision.reason if decision.takeover else "")
+        _, _, terminated, truncated, _ = env.step(
+            decision.action if decision.takeover else np.array([pedal], np.float32)
+        )
+        if terminated or truncated:
+            break
+    return reasons
+
+
+def test_a_danger_only_surrogate_leaves_a_disagreeing_agent_be_until_danger():
+    default = _takeover_reasons(SurrogateConfig(), pedal=-1.0)  # waits where the expert goes
+    assert "disagreement" in default
+    standing = _takeover_reasons(SurrogateConfig(danger_only=True), pedal=-1.0)
+    assert "disagreement" not in standing
+    first = [r != "" for r in default].index(True)
+    assert not any(standing[: first + 5])  # waiting is no danger until traffic comes close
+    rushing = _takeover_reasons(SurrogateConfig(danger_only=True), pedal=1.0)
+    assert "danger" in rushing and "disagreement" not in rushing
+    takeovers = [r != "" for r in rushing]
+    assert not all(takeovers[takeovers.index(True) :])  # hands back once calm, though disagreeing
+    guide = SurrogateHuman("left_turn", SurrogateConfig(danger_only=True))
+    assert guide.settings == {"danger_only": True}

@@ -117,15 +117,24 @@ def test_a_profiles_training_traffic_reaches_recording_and_fine_tuning_only():
         assert options == expected.get(key, set()), trial.name
 
 
-def test_every_step_labels_reach_the_guided_runs_of_their_scenarios_only():
+def test_a_scenarios_guided_options_and_threads_reach_its_fine_tuning_runs_only():
     from dataclasses import replace
 
     flag = "--surrogate.label_every_step=true"
     _, root, datasets = resolve(StudyConfig(profile="quick"))
-    labelled = replace(PROFILES["quick"], labels_every_step=("left_turn",))
-    with_flag = {t.name for t in plan(labelled, root, datasets) if flag in t.command}
+    recipe = replace(
+        PROFILES["quick"],
+        guided_options={"left_turn": (flag,)},
+        finetune_threads={"left_turn": 2},
+    )
+    trials = plan(recipe, root, datasets)
+    with_flag = {t.name for t in trials if flag in t.command}
     expected = {f"left_turn/{m}-s{s}" for m in ("pta-rlhg", "pa-rlhg", "hug-rl") for s in (0, 1, 2)}
     assert with_flag == expected
+    two = {t.name for t in trials if t.cpus == 2}
+    assert two == {t.name for t in trials if t.name.startswith("left_turn/") and t.resumable}
+    assert all("--threads=2" in t.command for t in trials if t.name in two)
+    assert all("--threads=1" in t.command for t in trials if t.resumable and t.name not in two)
 
 
 def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
@@ -136,6 +145,11 @@ def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
         assert "--policy=objects" in commands[f"{scenario}/tebc"]
         assert "--observation=objects" in commands[f"{scenario}/pta-rlhg-s0"]
         assert "--episodes=100" in commands[f"{scenario}/record"]
+    assert (
+        "overtake/pta-rlhg-s0/probe" in commands and "left_turn/pta-rlhg-s0/probe" not in commands
+    )
+    assert "--surrogate.danger_only=true" in commands["left_turn/pta-rlhg-s0"]
+    assert "--surrogate.danger_only=true" not in commands["overtake/pta-rlhg-s0"]
     profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=both, demos=5))
     commands = {t.name: t.command for t in plan(profile, root, datasets)}
     assert all("--episodes=5" in commands[f"{s}/record"] for s in both)
