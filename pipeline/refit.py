@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from pipeline.offline_data import Transitions, concatenate
 from pipeline.pretrain import BC_LR, bc_step
@@ -79,7 +80,8 @@ def refit(learner, labels: Transitions, config: RefitConfig, seed: int) -> dict:
     tail = max(1, config.steps // 10)
     losses = []
     actor.train()
-    for _ in range(config.steps):
+    bar = tqdm(range(config.steps), desc=f"refit on {len(labels)} labels", leave=False)
+    for _ in bar:
         rows = rng.integers(0, len(labels), size=config.batch_size)
         losses.append(bc_step(actor, optimizer, labels, rows, config.shift, shifts))
     actor.eval()
