@@ -71,15 +71,11 @@ class Profile:
     object_scenarios: tuple[str, ...] = ()
     """Scenarios whose policies read the object-level state: TEBC and every RL method on the
     object-level actor (``--policy=objects``, ``--observation=objects``) instead of the frames."""
-    scenario_episodes: dict[str, int] = field(default_factory=dict)
-    """Per scenario, fine-tuning episodes instead of ``episodes`` (a study's ``--episodes``
-    sets every scenario's)."""
     guided_options: dict[str, tuple[str, ...]] = field(default_factory=dict)
     """Per scenario, ``pipeline.finetune`` options added to its guided runs (the surrogate's
     rule, refits, updates per step: what a scenario's recipe needs beyond the defaults)."""
-    threads: dict[str, int] = field(default_factory=dict)
-    """Per scenario, the torch threads (and Ray CPUs) of its behaviour-cloning and fine-tuning
-    trials (default 1), for a scenario whose stages run one after the other anyway."""
+    finetune_threads: dict[str, int] = field(default_factory=dict)
+    """Per scenario, the torch threads (and Ray CPUs) of each fine-tuning run (default 1)."""
     probe_episodes: int = 40
     """Episodes of the intervention probe driven by each guided run's initial actor and
     snapshots, for Fig. 7's curve (0 - no probe)."""
@@ -105,17 +101,16 @@ class Profile:
 LEFT_TURN_RECIPE = (
     "--surrogate.label_every_step=true",
     "--surrogate.danger_only=true",
-    "--refit.every=25",
-    "--refit.steps=4000",
-    "--updates_per_step=0.1",
-    "--actor_warmup=500",
+    "--refit.every=50",
+    "--refit.steps=12000",
+    "--refit.scratch=true",
+    "--updates_per_step=0.25",
     "--unguided_episodes=0",
 )
 """The demo's guided fine-tuning on the left turn: the surrogate takes over only in danger and
-labels every step, so the agent drives into its own mistakes, labelled; every 25 episodes the
-actor is cloned again on the demonstrations and every label (DAgger's aggregate fit); a tenth
-of TD3's updates (the actor's from the 500th on) and no unguided tail, whose updates changed
-nothing measurable here
+labels every step, so the agent drives into its own mistakes, labelled; every 50 episodes the
+actor is cloned afresh on the demonstrations and every label (DAgger's fit); a quarter of TD3's
+updates and no unguided tail, whose updates changed nothing measurable here
 (docs/experiments.md, sessions 18-20)."""
 
 PROFILES = {
@@ -128,7 +123,7 @@ PROFILES = {
                     baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5,
                     object_scenarios=("overtake", "left_turn"), probe_episodes=120,
                     probed=("overtake",), guided_options={"left_turn": LEFT_TURN_RECIPE},
-                    threads={"left_turn": 2}, scenario_episodes={"left_turn": 200}),
+                    finetune_threads={"left_turn": 2}),
 }  # fmt: skip
 """``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
 end-to-end pipeline on Overtake (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn)
@@ -216,8 +211,6 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
-    if config.episodes is not None:
-        profile = replace(profile, scenario_episodes={})
     unknown = set(profile.methods) - set(METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
@@ -293,7 +286,6 @@ def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> T
 def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Trial:
     folder = root / scenario / name
     on_objects = profile.observation(scenario) == "objects"
-    threads = profile.threads.get(scenario, 1)
     command = PYTHON + [
         "pipeline.pretrain",
         f"--dataset={demos}",
@@ -302,15 +294,15 @@ def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Tria
         f"--steps={profile.bc_steps}",
         "--eval_episodes=0",
         "--seed=0",
-        f"--threads={threads}",
+        "--threads=1",
         f"--device={device}",
     ]
-    return Trial(f"{scenario}/{name}", folder, command, needs=[record_name], cpus=threads)
+    return Trial(f"{scenario}/{name}", folder, command, needs=[record_name])
 
 
 def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
     folder = root / scenario / f"{method}-s{seed}"
-    threads = profile.threads.get(scenario, 1)
+    threads = profile.finetune_threads.get(scenario, 1)
     command = PYTHON + [
         "pipeline.finetune",
         f"--scenario={scenario}",
@@ -318,7 +310,7 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
         f"--observation={profile.observation(scenario)}",
         f"--dataset={datasets / f'{scenario}-{method}-s{seed}'}",
         f"--demonstrations={datasets / f'{scenario}-demos'}",
-        f"--episodes={profile.scenario_episodes.get(scenario, profile.episodes)}",
+        f"--episodes={profile.episodes}",
         f"--seed={seed}",
         f"--out={folder}",
         f"--threads={threads}",

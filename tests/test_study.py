@@ -117,7 +117,7 @@ def test_a_profiles_training_traffic_reaches_recording_and_fine_tuning_only():
         assert options == expected.get(key, set()), trial.name
 
 
-def test_a_scenarios_guided_options_and_threads_reach_its_own_learners_only():
+def test_a_scenarios_guided_options_and_threads_reach_its_fine_tuning_runs_only():
     from dataclasses import replace
 
     flag = "--surrogate.label_every_step=true"
@@ -125,20 +125,16 @@ def test_a_scenarios_guided_options_and_threads_reach_its_own_learners_only():
     recipe = replace(
         PROFILES["quick"],
         guided_options={"left_turn": (flag,)},
-        threads={"left_turn": 2},
+        finetune_threads={"left_turn": 2},
     )
     trials = plan(recipe, root, datasets)
     with_flag = {t.name for t in trials if flag in t.command}
     expected = {f"left_turn/{m}-s{s}" for m in ("pta-rlhg", "pa-rlhg", "hug-rl") for s in (0, 1, 2)}
     assert with_flag == expected
-    learners = {
-        t.name for t in trials if t.command[2] in ("pipeline.pretrain", "pipeline.finetune")
-    }
     two = {t.name for t in trials if t.cpus == 2}
-    assert two == {n for n in learners if n.startswith("left_turn/")}
-    for trial in trials:
-        if trial.name in learners:
-            assert f"--threads={trial.cpus}" in trial.command, trial.name
+    assert two == {t.name for t in trials if t.name.startswith("left_turn/") and t.resumable}
+    assert all("--threads=2" in t.command for t in trials if t.name in two)
+    assert all("--threads=1" in t.command for t in trials if t.resumable and t.name not in two)
 
 
 def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
