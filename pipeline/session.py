@@ -113,6 +113,7 @@ def _guide_line(row: dict) -> str:
     settings = row.get("guide_settings") or {}
     if row["surrogate"]:
         labels = ", labelling every step" if settings.get("label_every_step") else ""
+        labels += ", taking over only in danger" if settings.get("danger_only") else ""
         if settings.get("perturbation_rate"):
             labels += (
                 f", perturbed: rate {settings['perturbation_rate']}, "

@@ -278,3 +278,14 @@ def test_a_first_write_killed_before_finalize_is_replayed_from_the_journal(tmp_p
         assert writer.next_episode == 1
     dataset = load(root)
     assert dataset.meta.total_episodes == 1 and len(dataset) == len(frames)
+
+
+def test_the_card_names_a_surrogate_that_takes_over_only_in_danger():
+    from pipeline.session import _guide_line
+
+    settings = {"danger_only": True, "label_every_step": True}
+    line = _guide_line({"surrogate": True, "guide": "surrogate", "guide_settings": settings})
+    assert line == (
+        "surrogate (scripted stand-in, not a person, labelling every step, "
+        "taking over only in danger)"
+    )
