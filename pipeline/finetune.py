@@ -61,7 +61,7 @@ from policies.networks import make_actor, make_critic
 from policies.td3 import BATCH_KEYS as TD3_BATCH_KEYS
 from policies.td3 import TD3Config, TD3Learner
 from scenarios import ENV_IDS
-from scenarios.config import BLIND_SPOT_MODES, RewardConfig
+from scenarios.config import RewardConfig
 
 CHECKPOINT = "pretrained_model"
 SNAPSHOTS = "snapshots"
@@ -175,11 +175,6 @@ class FinetuneConfig:
     density_low: float | None = None
     """Varied traffic - each episode draws its density uniformly in [density_low, density] from
     its seed; None, the default, keeps every episode at ``density``."""
-    blind_spot: str = "none"
-    """The camera's blind spot in the training episodes - none, or a mode of the test protocol's
-    (road_users, empty, black): the policy and a camera-perception guide then see what the test
-    shows them, road users that appear late from the hidden region included. The demonstrations
-    keep the camera they were recorded with."""
     reward: RewardConfig = field(default_factory=RewardConfig)
     """Reward constants of the online episodes (``--reward.wrong_destination=-10``, ...); the
     preloaded demonstrations keep the rewards they were recorded with."""
@@ -332,11 +327,6 @@ def checked_config(config: FinetuneConfig) -> tuple[FinetuneConfig, Method]:
         raise ValueError(f"--updates_per_step must be positive, got {config.updates_per_step}")
     if config.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {config.episodes}")
-    if config.blind_spot not in ("none", *BLIND_SPOT_MODES):
-        raise ValueError(
-            f"--blind_spot must be none or one of {', '.join(BLIND_SPOT_MODES)}, "
-            f"got {config.blind_spot!r}"
-        )
     method = METHODS[config.method]
     if config.refit.every < 0 or config.refit.steps < 1:
         raise ValueError("--refit.every must be >= 0 and --refit.steps >= 1")
@@ -419,12 +409,7 @@ class Session:
     def __init__(self, config: FinetuneConfig, method: Method, run_id: str) -> None:
         self.config, self.run_id = config, run_id
         self.env = make_training_env(
-            config.scenario,
-            config.density,
-            config.rear_vacancy,
-            config.density_low,
-            config.reward,
-            config.blind_spot,
+            config.scenario, config.density, config.rear_vacancy, config.density_low, config.reward
         )
         self.base = self.env.unwrapped
         fps = self.base.config["policy_frequency"]
@@ -779,7 +764,6 @@ def _summarize(out: Path, config: FinetuneConfig, timing: dict, guide, refits: i
         "surrogate": bool(guide is not None and guide.is_surrogate),
         "labels_every_step": bool(guide is not None and guide.settings.get("label_every_step")),
         "danger_only": bool(guide is not None and guide.settings.get("danger_only")),
-        "blind_spot": config.blind_spot,
         "final_window": len(tail),
         "final_window_guided": not unguided,
         "final_return_mean": mean("return", tail),

@@ -12,7 +12,7 @@ from guides.keyboard import KeyboardGuide
 from pipeline.dataset import total_episodes
 from pipeline.offline_data import episode_summaries
 from scenarios import ENV_IDS
-from scenarios.config import BLIND_SPOT_MODES, RewardConfig
+from scenarios.config import RewardConfig
 
 GUIDES = ("surrogate", "keyboard", "gamepad")
 """surrogate: the scripted stand-in; keyboard, gamepad: a person in a pygame window."""
@@ -24,14 +24,8 @@ def make_training_env(
     rear_vacancy: float = 0.0,
     density_low: float | None = None,
     reward: RewardConfig | None = None,
-    blind_spot: str = "none",
 ) -> gym.Env:
-    """The scenario as recording and fine-tuning drive it; ``blind_spot`` hides a region of the
-    camera as the test protocol does (none, or a mode of ``BLIND_SPOT_MODES``)."""
-    if blind_spot not in ("none", *BLIND_SPOT_MODES):
-        raise ValueError(
-            f"blind_spot must be none or one of {', '.join(BLIND_SPOT_MODES)}, got {blind_spot!r}"
-        )
+    """The scenario as recording and fine-tuning drive it."""
     if not 0.0 <= rear_vacancy < 1.0:
         raise ValueError(f"rear_vacancy must be in [0, 1), got {rear_vacancy}")
     if rear_vacancy and scenario != "overtake":
@@ -39,13 +33,7 @@ def make_training_env(
     config = {"rear_vacancy": rear_vacancy} if rear_vacancy else {}
     if density_low is not None:
         config["density_low"] = density_low
-    return gym.make(
-        ENV_IDS[scenario],
-        density=density,
-        config=config or None,
-        reward=reward,
-        blind_spot=False if blind_spot == "none" else blind_spot,
-    )
+    return gym.make(ENV_IDS[scenario], density=density, config=config or None, reward=reward)
 
 
 def make_guide(

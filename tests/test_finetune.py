@@ -8,9 +8,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import replace
 
-import numpy as np
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -18,12 +16,11 @@ from safetensors.torch import load_file
 
 from evaluation.intervention_probe import ProbeConfig, probe
 from guides import SurrogateConfig
-from pipeline.finetune import METHODS, FinetuneConfig, episode_seed, finetune
+from pipeline.finetune import METHODS, FinetuneConfig, finetune
 from pipeline.offline_data import load_transitions
 from pipeline.pretrain import PretrainConfig, pretrain
 from pipeline.record import RecordConfig, record
 from pipeline.refit import RefitConfig
-from pipeline.session import make_training_env
 from pipeline.writer import wait_for_writer
 from policies.checkpoint import load_training_state
 from policies.td3 import TD3Config
@@ -233,33 +230,6 @@ def test_a_surrogate_labelling_every_step_labels_the_guided_episodes_in_the_data
     assert data.is_labelled[guided].all() and not data.is_labelled[unguided].any()
     assert (data.guide_action[guided] != data.action[guided]).any(), "labels, not the actions"
     assert "labelling every step" in (dataset / "README.md").read_text()
-
-
-def test_training_under_the_blind_spot_stores_only_what_the_camera_shows(setup, tmp_path):
-    """The run's episode driven again without the blind spot shows more road users in some steps
-    than the dataset holds, and never fewer; an unknown mode is refused before anything runs."""
-    dataset = tmp_path / "online"
-    config = FinetuneConfig(
-        method="td3", dataset=str(dataset), out=str(tmp_path / "run"), episodes=1,
-        blind_spot="road_users", **SMALL,
-    )  # fmt: skip
-    assert finetune(config)["blind_spot"] == "road_users"
-    wait_for_writer(dataset)
-    stored = LeRobotDataset(f"local/{dataset.name}", root=dataset).hf_dataset.with_format("numpy")
-    env = make_training_env("overtake", 1.0)
-    observation, _ = env.reset(seed=episode_seed(config.seed, 0))
-    counts = []
-    for objects, action in zip(stored["observation.objects"], stored["action"], strict=True):
-        counts.append(
-            (int((objects[:, -1] >= 0).sum()), int((observation["objects"][:, -1] >= 0).sum()))
-        )
-        observation, *_ = env.step(action.astype(np.float32).reshape(1))
-    env.close()
-    assert all(hidden <= shown for hidden, shown in counts)
-    assert any(hidden < shown for hidden, shown in counts), counts
-    with pytest.raises(ValueError, match="--blind_spot must be none or one of"):
-        finetune(replace(config, blind_spot="fog", out=str(tmp_path / "refused")))
-    assert not (tmp_path / "refused").exists()
 
 
 def test_refits_come_every_k_guided_episodes_and_survive_a_kill_before_their_checkpoint(
