@@ -127,6 +127,7 @@ def perception_bound(config: PerceptionBoundConfig) -> dict:
                 ),
                 blind_spot,
                 desc=f"expert, perception {perception}, evaluation seed {seed}",
+                frames=False,  # the expert reads the simulator, never the image
             )
             drove += [{"perception": perception, "evaluation_seed": seed, **r} for r in seed_rows]
         rows += drove

@@ -59,10 +59,18 @@ def evaluate_policy(
     progress: bool = True,
     observer: EpisodeObserver | None = None,
 ) -> list[dict]:
-    """One row per episode of ``actor``: outcome, survival distance, return and smoothness."""
+    """One row per episode of ``actor``: outcome, survival distance, return and smoothness.
+    The camera is drawn only for a policy on the frames, or for ``observer``'s films."""
     agent = PolicyAgent(actor.eval())
     return drive_unguided(
-        lambda env: agent, scenario, seeds, densities, blind_spot, progress, observer=observer
+        lambda env: agent,
+        scenario,
+        seeds,
+        densities,
+        blind_spot,
+        progress,
+        observer=observer,
+        frames=not agent.reads_objects or observer is not None,
     )
 
 
@@ -75,10 +83,12 @@ def drive_unguided(
     progress: bool = True,
     desc: str | None = None,
     observer: EpisodeObserver | None = None,
+    frames: bool = True,
 ) -> list[dict]:
     """One row per episode driven by ``make_agent(env)`` without guidance (a policy, or a
     scripted driver that reads the environment): outcome, distance, return and smoothness.
-    ``observer`` (None: nothing is called) sees every step and every finished episode."""
+    ``observer`` (None: nothing is called) sees every step and every finished episode;
+    ``frames=False`` leaves the camera undrawn (a driver that does not read the image)."""
     densities = densities or [1.0] * len(seeds)
     if len(densities) != len(seeds):
         raise ValueError("one density per seed")
@@ -92,7 +102,9 @@ def drive_unguided(
     for k, (seed, density) in enumerate(bar):
         key = round(float(density), 6)
         if key not in envs:
-            envs[key] = gym.make(ENV_IDS[scenario], density=key, blind_spot=blind_spot)
+            envs[key] = gym.make(
+                ENV_IDS[scenario], density=key, blind_spot=blind_spot, frames=frames
+            )
         agent = make_agent(envs[key])
         if observer is not None:
             agent = _Observed(agent, envs[key], observer)

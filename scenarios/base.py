@@ -13,8 +13,9 @@ import numpy as np
 from gymnasium import spaces
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.envs.common.action import ActionType
-from highway_env.envs.common.graphics import EnvViewer
+from highway_env.envs.common.graphics import EnvViewer, ObservationGraphics
 from highway_env.envs.common.observation import ObservationType
+from highway_env.road.graphics import RoadGraphics
 
 from scenarios.config import BLIND_SPOT_MODES, REWARD_TERMS, CameraConfig, RewardConfig
 from scenarios.geometry import NO_CONFLICT_TTC, time_to_collision
@@ -102,6 +103,7 @@ class CameraObservation(ObservationType):
     def __init__(self, env: DrivingScenario, **kwargs) -> None:
         super().__init__(env)
         self.camera: CameraConfig = env.camera
+        self._black = np.zeros((self.camera.height, self.camera.width, 3), np.uint8)
 
     def space(self) -> spaces.Dict:
         return spaces.Dict(
@@ -118,7 +120,7 @@ class CameraObservation(ObservationType):
 
     def observe(self) -> dict[str, np.ndarray]:
         return {
-            "image": self.env.camera_image(),
+            "image": self.env.camera_image() if self.env.frames else self._black,
             "state": self.env.ego_state(),
             "objects": self.env.visible_road_users(),
         }
@@ -143,12 +145,13 @@ class DrivingScenario(AbstractEnv):
         reward: RewardConfig | None = None,
         config: dict | None = None,
         render_mode: str | None = None,
+        frames: bool = True,
         **unknown,
     ) -> None:
         if unknown:
             raise TypeError(
                 f"{type(self).__name__} got unknown option(s) {sorted(unknown)}; "
-                "valid options are density, blind_spot, reward, config, render_mode"
+                "valid options are density, blind_spot, reward, config, render_mode, frames"
             )
         if not isinstance(density, int | float) or not 0.0 < float(density) <= 2.0:
             raise ValueError(f"density must be a number in (0, 2], got {density!r}")
@@ -164,6 +167,9 @@ class DrivingScenario(AbstractEnv):
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
             )
+        self.frames = bool(frames)
+        """False - ``observation["image"]`` stays black and the camera is not drawn: for drivers
+        that read the object rows or the simulator, whose steps it would slow by a third."""
         self.density = float(density)
         self.nominal_density = self.density
         self.blind_spot = blind_spot
@@ -401,12 +407,15 @@ class DrivingScenario(AbstractEnv):
             )
             self._camera_viewer = EnvViewer(self, config=viewer_config)
         self._camera_viewer.observer_vehicle = self.vehicle
-        image = self._render_camera()
+        if self.blind_spot == "road_users":
+            image, road_only = self._render_camera_and_road()
+        else:
+            image = self._render_camera()
         if self.blind_spot:
             x0, y0, x1, y1 = self._blind_spot_pixels()
             region = (slice(y0, y1), slice(x0, x1))
             if self.blind_spot == "road_users":
-                image[region] = self._render_camera(road_users=False)[region]
+                image[region] = road_only[region]
             else:
                 image[region] = self.camera.empty_colour if self.blind_spot == "empty" else 0
         return np.ascontiguousarray(image, dtype=np.uint8)
@@ -461,6 +470,37 @@ class DrivingScenario(AbstractEnv):
             return self._camera_viewer.get_image()
         finally:
             self.road.vehicles, self.road.objects = vehicles, objects
+
+    def _render_camera_and_road(self) -> tuple[np.ndarray, np.ndarray]:
+        """The frame and the frame with the ego alone on the road (``_render_camera`` with and
+        without road users), drawing the road once: the road's lanes and markings are most of a
+        frame's cost, and the road users are drawn on a copy of it in the order
+        ``EnvViewer.display`` draws them."""
+        viewer = self._camera_viewer
+        surface = viewer.sim_surface
+        surface.move_display_window_to(viewer.window_position())
+        RoadGraphics.display(self.road, surface)
+        road = surface.copy()
+        vehicles, objects = self.road.vehicles, self.road.objects
+        self.road.vehicles, self.road.objects = [self.vehicle], []
+        try:
+            self._draw_road_users(surface)
+            road_only = viewer.get_image()
+        finally:
+            self.road.vehicles, self.road.objects = vehicles, objects
+        surface.blit(road, (0, 0))
+        self._draw_road_users(surface)
+        return viewer.get_image(), road_only
+
+    def _draw_road_users(self, surface) -> None:
+        RoadGraphics.display_road_objects(self.road, surface, offscreen=True)
+        RoadGraphics.display_traffic(
+            self.road,
+            surface,
+            simulation_frequency=self.config["simulation_frequency"],
+            offscreen=True,
+        )
+        ObservationGraphics.display(self.observation_type, surface)
 
     def close(self) -> None:
         if self._camera_viewer is not None:

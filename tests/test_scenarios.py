@@ -147,6 +147,29 @@ def test_the_empty_colour_is_the_bare_world_surface(env_id):
     assert tuple(colours[counts.argmax()]) == gym.make(env_id).unwrapped.camera.empty_colour
 
 
+@pytest.mark.parametrize("env_id", IDS)
+def test_without_frames_the_image_is_black_and_the_episode_the_same(env_id):
+    """``frames=False`` (drivers that read the object rows) skips the camera and nothing else:
+    the same actions give the same states, road users, rewards and end."""
+    runs = []
+    for frames in (True, False):
+        env = gym.make(env_id, blind_spot="road_users", frames=frames)
+        obs, _ = env.reset(seed=11)
+        steps, done = [], False
+        while not done:
+            action = np.array([0.4 if env_id == IDS[1] else 0.1 * np.sin(len(steps))], np.float32)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            steps.append((obs["state"], obs["objects"], reward, obs["image"].any()))
+            done = terminated or truncated
+        runs.append(steps)
+    drawn, black = runs
+    assert len(drawn) == len(black) > 5
+    for (s1, o1, r1, any1), (s2, o2, r2, any2) in zip(drawn, black, strict=True):
+        np.testing.assert_array_equal(s1, s2)
+        np.testing.assert_array_equal(o1, o2)
+        assert r1 == r2 and any1 and not any2
+
+
 def test_an_unknown_blind_spot_mode_is_refused():
     with pytest.raises(TypeError, match="blind_spot must be"):
         gym.make(IDS[0], blind_spot="grey")
