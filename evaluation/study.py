@@ -56,6 +56,9 @@ class Profile:
     """Test episodes per evaluation seed."""
     test_seeds: int
     """Evaluation seeds per policy."""
+    record_workers: int = 2
+    """Processes that drive the demonstrations at once (Ray reserves as many CPUs); the dataset
+    is the same for any number."""
     extra_blind_spots: tuple[str, ...] = ()
     """Blind-spot modes tested besides the protocol's (``road_users``), e.g. ``none`` to tell the
     blind spot's effect from the lower traffic's; written to ``<run>/test-<mode>/``."""
@@ -74,6 +77,8 @@ class Profile:
     guided_options: dict[str, tuple[str, ...]] = field(default_factory=dict)
     """Per scenario, ``pipeline.finetune`` options added to its guided runs (the surrogate's
     rule, refits, updates per step: what a scenario's recipe needs beyond the defaults)."""
+    bc_threads: int = 1
+    """Torch threads (and Ray CPUs) of each behaviour-cloning trial."""
     finetune_threads: dict[str, int] = field(default_factory=dict)
     """Per scenario, the torch threads (and Ray CPUs) of each fine-tuning run (default 1)."""
     probe_episodes: int = 40
@@ -123,7 +128,7 @@ PROFILES = {
                     baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5,
                     object_scenarios=("overtake", "left_turn"), probe_episodes=120,
                     probed=("overtake",), guided_options={"left_turn": LEFT_TURN_RECIPE},
-                    finetune_threads={"left_turn": 2}),
+                    bc_threads=2, finetune_threads={"left_turn": 2}),
 }  # fmt: skip
 """``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
 end-to-end pipeline on Overtake (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn)
@@ -275,11 +280,16 @@ def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> T
         f"--episodes={profile.demos}",
         f"--dataset={demos}",
         "--seed=0",
+        f"--workers={profile.record_workers}",
         *profile.traffic_options(scenario, "record"),
     ]
     # a partial recording would be appended to: start it over
     return Trial(
-        f"{scenario}/record", root / scenario / "demos", command, clears=[demos, journal_dir(demos)]
+        f"{scenario}/record",
+        root / scenario / "demos",
+        command,
+        clears=[demos, journal_dir(demos)],
+        cpus=profile.record_workers,
     )
 
 
@@ -294,10 +304,12 @@ def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Tria
         f"--steps={profile.bc_steps}",
         "--eval_episodes=0",
         "--seed=0",
-        "--threads=1",
+        f"--threads={profile.bc_threads}",
         f"--device={device}",
     ]
-    return Trial(f"{scenario}/{name}", folder, command, needs=[record_name])
+    return Trial(
+        f"{scenario}/{name}", folder, command, needs=[record_name], cpus=profile.bc_threads
+    )
 
 
 def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:

@@ -87,7 +87,9 @@ class SurrogateConfig:
     perturbation_steps: int = 10
     """How long a perturbation lasts [steps of 0.2 s]."""
     seed: int = 0
-    """Seed of the noise, fatigue and perturbation draws."""
+    """Seed of the noise, fatigue and perturbation draws; each episode draws from its own stream
+    (``seed``, episode index), so that an episode is the same whichever episodes came before it
+    (recording in parallel workers, resuming a run)."""
 
 
 class SurrogateHuman:
@@ -123,10 +125,10 @@ class SurrogateHuman:
                 f"perturbation_steps must be at least 1, got {self.config.perturbation_steps}"
             )
         self.expert = make_expert(scenario, perception=perception, **STYLES[style])
-        self.rng = np.random.default_rng(self.config.seed)
         self.reset(0)
 
     def reset(self, episode: int) -> None:
+        self.rng = np.random.default_rng([self.config.seed, episode])
         self.expert.reset()
         self.willing = self.rng.uniform() < self.config.fatigue**episode
         self._disagreeing = 0

@@ -18,9 +18,13 @@ episodes kept.
 
 from __future__ import annotations
 
+import ctypes
+import multiprocessing
+import os
 import signal
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,6 +74,10 @@ class RecordConfig:
     turn)."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     """How the surrogate human behaves."""
+    workers: int = 1
+    """The surrogate's episodes driven at once, each worker a process with its own simulator;
+    the dataset is the same as with one (episode k is reset with seed ``seed + k`` and the
+    surrogate draws its noise per episode). A person drives one at a time."""
 
 
 def record(config: RecordConfig) -> dict:
@@ -112,17 +120,24 @@ def _check(config: RecordConfig) -> None:
         raise ValueError(f"realtime_factor must be > 0, got {config.realtime_factor}")
     if config.duration is not None and not config.duration > 0:
         raise ValueError(f"duration must be > 0 seconds, got {config.duration}")
+    if config.workers < 1:
+        raise ValueError(f"workers must be at least 1, got {config.workers}")
+    if config.workers > 1 and config.guide != "surrogate":
+        raise ValueError(f"a person drives one episode at a time: --workers=1 with {config.guide}")
 
 
 def _session(config, env, guide, writer, log, log_path, stats) -> None:
     """Drive until ``config.episodes`` are kept, or until the person ends the session."""
-    first = writer.next_episode
     bar = tqdm(total=config.episodes, desc=f"record {config.scenario} ({guide.kind})")
     held = HeldLog(log)
+    driven = (
+        _driven_in_workers(config, writer.next_episode)
+        if config.workers > 1
+        else _driven_here(config, env, guide, writer.next_episode, stats)
+    )
     try:
-        while stats["episodes"] < config.episodes:
-            episode = first + stats["episodes"]  # a discarded episode is driven again
-            frames, summary = run_episode(env, guide, episode, config.seed + episode, log=held)
+        for frames, summary, messages in driven:
+            held.messages = messages
             if not guide.review(summary):
                 held.drop()
                 stats["discarded"] += 1
@@ -144,7 +159,65 @@ def _session(config, env, guide, writer, log, log_path, stats) -> None:
     except SessionEnded as ended:
         print(f"session ended: {ended}", file=sys.stderr, flush=True)
     finally:
+        driven.close()
         bar.close()
+
+
+def _driven_here(config, env, guide, first: int, stats: dict) -> Iterator[tuple]:
+    """Episodes driven in this process, ``(frames, summary, log messages)``; a discarded
+    episode is driven again with its seed."""
+    while stats["episodes"] < config.episodes:
+        episode = first + stats["episodes"]
+        collected = HeldLog(None)
+        frames, summary = run_episode(env, guide, episode, config.seed + episode, log=collected)
+        yield frames, summary, collected.messages
+
+
+def _driven_in_workers(config, first: int) -> Iterator[tuple]:
+    """The surrogate's episodes driven by ``config.workers`` processes, yielded in order."""
+    episodes = range(first, first + config.episodes)
+    context = multiprocessing.get_context("fork")  # the simulator and guide are rebuilt in each
+    with context.Pool(config.workers, _start_worker, (config, os.getpid())) as pool:
+        yield from pool.imap(_drive_one, episodes)
+
+
+_WORKER: dict = {}
+
+
+def _start_worker(config: RecordConfig, parent: int) -> None:
+    _die_with(parent)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the recorder's to handle
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    env = make_training_env(
+        config.scenario, config.density, config.rear_vacancy, config.density_low
+    )
+    if config.duration is not None:
+        env.unwrapped.config["duration"] = float(config.duration)
+    _WORKER.update(config=config, env=env, guide=guide_of(config))
+
+
+def _die_with(parent: int) -> None:
+    """Kill this worker when the recorder dies, even by SIGKILL (Linux's parent-death signal):
+    an orphaned worker would hold the writer process's pipe open, and the writer would never
+    notice that the recorder is gone and finish the journal."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (AttributeError, OSError):  # not Linux: the pool's own shutdown ends the workers
+        return
+    if os.getppid() != parent:  # the recorder died before the signal was armed
+        os._exit(1)
+
+
+PR_SET_PDEATHSIG = 1
+
+
+def _drive_one(episode: int) -> tuple:
+    collected = HeldLog(None)
+    config = _WORKER["config"]
+    frames, summary = run_episode(
+        _WORKER["env"], _WORKER["guide"], episode, config.seed + episode, log=collected
+    )
+    return frames, summary, collected.messages
 
 
 def _report(summary, verdict: str, guide) -> None:
@@ -162,7 +235,7 @@ class HeldLog:
     """Holds one episode's MCAP messages until it is kept: a discarded episode, or one cut off
     by the end of the session, leaves nothing in the log (as in the dataset)."""
 
-    def __init__(self, log: McapLog) -> None:
+    def __init__(self, log: McapLog | None) -> None:
         self.log, self.messages = log, []
 
     def write(self, topic: str, message: dict, advance: bool = False) -> None:

@@ -16,7 +16,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 import scenarios
 from guides import SurrogateConfig, SurrogateHuman
 from pipeline.dataset import DatasetError, episode_columns, features_for, total_episodes
-from pipeline.mcap_log import McapLog, summarize
+from pipeline.mcap_log import McapLog, read_messages, summarize
 from pipeline.offline_data import load_transitions
 from pipeline.record import RecordConfig, record
 from pipeline.rollout import run_episode
@@ -140,8 +140,35 @@ def test_append_and_schema_mismatch(tmp_path):
     assert before == after, "a refused recording writes nothing"
 
 
-@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
-def test_killed_mid_episode_keeps_every_finished_episode(tmp_path, signum):
+def test_workers_record_the_same_dataset_and_log_as_one_process(tmp_path):
+    """Episodes driven by two worker processes reach the dataset and the MCAP log in order and
+    equal to the ones a single process drives (seeds, surrogate noise, every column)."""
+    roots = {}
+    for workers in (1, 2):
+        roots[workers] = tmp_path / f"workers-{workers}"
+        record(
+            RecordConfig(
+                scenario="left_turn", episodes=3, seed=7, duration=5.0, workers=workers,
+                dataset=str(roots[workers]),
+            )
+        )  # fmt: skip
+    one, two = (load(roots[w]).hf_dataset.with_format("numpy") for w in (1, 2))
+    assert len(one) == len(two) > 0
+    for key in ("action", "observation.state", "observation.objects", "episode_index"):
+        np.testing.assert_array_equal(np.stack(one[key]), np.stack(two[key]), err_msg=key)
+    assert not np.all(np.stack(one["action"]) == np.round(np.stack(one["action"]))), "no noise"
+    logs = [list(read_messages(next((roots[w] / "logs").glob("*.mcap")))) for w in (1, 2)]
+    assert [t for t, _ in logs[0]] == [t for t, _ in logs[1]]
+    assert summarize(next((roots[2] / "logs").glob("*.mcap")))["episodes"] == 3
+    with pytest.raises(ValueError, match="a person drives one episode at a time"):
+        record(RecordConfig(guide="keyboard", workers=2, dataset=str(tmp_path / "refused")))
+
+
+@pytest.mark.parametrize(
+    ("signum", "workers"),
+    [(signal.SIGKILL, 1), (signal.SIGTERM, 1), (signal.SIGINT, 1), (signal.SIGKILL, 2)],
+)  # fmt: skip
+def test_killed_mid_episode_keeps_every_finished_episode(tmp_path, signum, workers):
     root = tmp_path / "killed"
     command = [
         sys.executable,
@@ -150,6 +177,7 @@ def test_killed_mid_episode_keeps_every_finished_episode(tmp_path, signum):
         "--scenario=overtake",
         "--episodes=50",
         f"--dataset={root}",
+        f"--workers={workers}",
     ]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     info = root / "meta" / "info.json"

@@ -131,10 +131,20 @@ def test_a_scenarios_guided_options_and_threads_reach_its_fine_tuning_runs_only(
     with_flag = {t.name for t in trials if flag in t.command}
     expected = {f"left_turn/{m}-s{s}" for m in ("pta-rlhg", "pa-rlhg", "hug-rl") for s in (0, 1, 2)}
     assert with_flag == expected
-    two = {t.name for t in trials if t.cpus == 2}
+    two = {t.name for t in trials if t.cpus == 2 and t.resumable}
     assert two == {t.name for t in trials if t.name.startswith("left_turn/") and t.resumable}
     assert all("--threads=2" in t.command for t in trials if t.name in two)
     assert all("--threads=1" in t.command for t in trials if t.resumable and t.name not in two)
+    records = [t for t in trials if t.name.endswith("/record")]
+    assert records and all(t.cpus == 2 and "--workers=2" in t.command for t in records)
+    cloned = [t for t in trials if "pipeline.pretrain" in t.command]
+    assert cloned and all(t.cpus == 1 and "--threads=1" in t.command for t in cloned)
+    two_threads = plan(replace(recipe, bc_threads=2), root, datasets)
+    assert all(
+        t.cpus == 2 and "--threads=2" in t.command
+        for t in two_threads
+        if "pipeline.pretrain" in t.command
+    )
 
 
 def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
