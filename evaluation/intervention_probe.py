@@ -106,9 +106,10 @@ def probe(config: ProbeConfig) -> list[dict]:
     for episode, path in points:
         actor = load_policy(checkpoint_folder(path), device=device).eval()
         scenario = actor.config.scenario
-        env = gym.make(ENV_IDS[scenario], density=config.density)
-        guide = SurrogateHuman(scenario, config.surrogate)
         agent = PolicyAgent(actor, noise_std=config.exploration_noise, rng=np.random.default_rng(0))
+        # the surrogate reads the simulator: the camera is drawn only for a policy on frames
+        env = gym.make(ENV_IDS[scenario], density=config.density, frames=not agent.reads_objects)
+        guide = SurrogateHuman(scenario, config.surrogate)
         totals = {"interventions": 0, "intervened_steps": 0, "steps": 0, "success": 0}
         reasons: dict[str, int] = {}
         for k, seed in enumerate(tqdm(seeds, desc=f"probe {Path(path).name}")):
