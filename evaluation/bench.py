@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import statistics
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
@@ -36,6 +36,14 @@ class BenchConfig:
     """Reset seed of the first episode of each run."""
     json: str | None = "outputs/bench/simulator.json"
     """Where to write the results (None - print only)."""
+    parts: list[str] = field(default_factory=lambda: list(PARTS))
+    """Which benchmarks to run (default - all of ``PARTS``)."""
+
+
+PARTS = ("simulator", "recording", "bc_data", "learner", "camera", "workers")
+"""simulator, recording (overtaking, one process), bc_data, learner, camera (the test
+protocol's step with and without the camera drawn), workers (left-turn recording, 1 and 2
+processes)."""
 
 
 def camera_observation(camera) -> dict:
@@ -223,16 +231,99 @@ def bench_bc_data(config: BenchConfig, episodes: int = 4) -> dict:
     }
 
 
+def bench_camera(config: BenchConfig) -> list[dict]:
+    """Steps/s of each scenario under the test protocol's blind spot (``road_users``), the camera
+    drawn (a policy on frames) and not drawn (``frames=False``: a policy on objects), runs
+    interleaved; the median of ``repeats``."""
+    rows = []
+    for name, env_id in scenarios.ENV_IDS.items():
+        drawn = gym.make(env_id, blind_spot="road_users")
+        undrawn = gym.make(env_id, blind_spot="road_users", frames=False)
+        with_camera, without = [], []
+        for repeat in range(config.repeats):
+            seed = config.seed + 100 * repeat
+            with_camera.append(steps_per_second(drawn, config.steps, seed))
+            without.append(steps_per_second(undrawn, config.steps, seed))
+        rows.append(
+            {
+                "scenario": name,
+                "camera_steps_per_s": statistics.median(with_camera),
+                "no_camera_steps_per_s": statistics.median(without),
+            }
+        )
+    return rows
+
+
+def bench_workers(config: BenchConfig, episodes: int = 10) -> list[dict]:
+    """Wall seconds to record ``episodes`` left-turn demonstrations with the surrogate, until
+    the dataset is closed, with one and two driving processes (``pipeline.record --workers``)."""
+    import tempfile
+
+    from pipeline.record import RecordConfig, record
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for workers in (1, 2):
+            start = time.perf_counter()
+            record(
+                RecordConfig(
+                    scenario="left_turn",
+                    episodes=episodes,
+                    seed=config.seed,
+                    workers=workers,
+                    dataset=str(Path(tmp) / f"workers-{workers}"),
+                )
+            )
+            rows.append(
+                {"workers": workers, "episodes": episodes, "seconds": time.perf_counter() - start}
+            )
+    return rows
+
+
 def main() -> None:
     config = draccus.parse(config_class=BenchConfig)
-    rows = bench_simulators(config)
-    recording = bench_recording(config)
-    bc_data = bench_bc_data(config)
-    from evaluation.learner_bench import bench_learner, format_table
-    from policies.cpu import keep_freed_memory
+    unknown = set(config.parts) - set(PARTS)
+    if unknown:
+        raise SystemExit(f"unknown --parts {sorted(unknown)}; choose from {list(PARTS)}")
+    results = {}
+    if "simulator" in config.parts:
+        results["simulator"] = _print_simulators(config, bench_simulators(config))
+    if "recording" in config.parts:
+        results["recording"] = _print_recording(config, bench_recording(config))
+    if "bc_data" in config.parts:
+        results["bc_data"] = _print_bc_data(bench_bc_data(config))
+    if "learner" in config.parts:
+        from evaluation.learner_bench import bench_learner, format_table
+        from policies.cpu import keep_freed_memory
 
-    keep_freed_memory()
-    learner = bench_learner(config.repeats)
+        keep_freed_memory()
+        results["learner"] = bench_learner(config.repeats)
+        print(f"\nlearner, batch 128, median of {config.repeats} runs")
+        print(format_table(results["learner"]))
+    if "camera" in config.parts:
+        results["camera"] = bench_camera(config)
+        print(f"\ntest protocol's step (blind spot road_users), median of {config.repeats}")
+        print("| scenario | camera drawn [steps/s] | frames=False [steps/s] |\n|---|---|---|")
+        for row in results["camera"]:
+            print(
+                f"| {row['scenario']} | {row['camera_steps_per_s']:.1f} | "
+                f"{row['no_camera_steps_per_s']:.1f} |"
+            )
+    if "workers" in config.parts:
+        results["workers"] = bench_workers(config)
+        print("\nleft-turn recording, surrogate, until the dataset is closed")
+        for row in results["workers"]:
+            print(
+                f"  {row['workers']} worker(s): {row['episodes']} episodes in "
+                f"{row['seconds']:.1f} s"
+            )
+    if config.json:
+        path = Path(config.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(results, indent=2, default=str) + "\n")
+
+
+def _print_simulators(config: BenchConfig, rows: list[dict]) -> list[dict]:
     print(f"simulator throughput, zero action, median of {config.repeats} x {config.steps} steps")
     print(
         "| scenario | ours [steps/s] | raw highway-env [steps/s] | overhead | resets/s ours / raw |"
@@ -244,6 +335,10 @@ def main() -> None:
             f"{row['raw_highway_env_steps_per_s']:.1f} | {row['overhead']:+.1%} | "
             f"{row['ours_resets_per_s']:.1f} / {row['raw_highway_env_resets_per_s']:.1f} |"
         )
+    return rows
+
+
+def _print_recording(config: BenchConfig, recording: dict) -> dict:
     print(
         f"\nrecording (overtake, surrogate guide, median of {config.repeats} x "
         f"{recording['episodes']} episodes): {recording['bare_frames_per_s']:.1f} frames/s bare, "
@@ -252,24 +347,17 @@ def main() -> None:
         f"{recording['driving_frames_per_s']:.1f} frames/s while driving "
         f"({recording['slowdown_while_driving']:.1%} slower)"
     )
+    return recording
+
+
+def _print_bc_data(bc_data: dict) -> dict:
     print(
         f"\nBC data path ({bc_data['frames']} frames, median of {bc_data['repeats']}): "
         f"{bc_data['delta_timestamps_frames_per_s']:.0f} frames/s through lerobot's "
         f"delta_timestamps, {bc_data['preload_frames_per_s']:.0f} frames/s decoded once "
         "into memory (pipeline.offline_data)"
     )
-    print(f"\nlearner, batch 128, median of {config.repeats} runs")
-    print(format_table(learner))
-    if config.json:
-        path = Path(config.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        results = {
-            "simulator": rows,
-            "recording": recording,
-            "bc_data": bc_data,
-            "learner": learner,
-        }
-        path.write_text(json.dumps(results, indent=2, default=str) + "\n")
+    return bc_data
 
 
 if __name__ == "__main__":
