@@ -103,7 +103,7 @@ class CameraObservation(ObservationType):
     def __init__(self, env: DrivingScenario, **kwargs) -> None:
         super().__init__(env)
         self.camera: CameraConfig = env.camera
-        self._black = np.zeros((self.camera.height, self.camera.width, 3), np.uint8)
+        self._frame_shape = (self.camera.height, self.camera.width, 3)
 
     def space(self) -> spaces.Dict:
         return spaces.Dict(
@@ -118,9 +118,12 @@ class CameraObservation(ObservationType):
             }
         )
 
+    def _black(self) -> np.ndarray:
+        return np.zeros(self._frame_shape, np.uint8)  # a new array: observations share nothing
+
     def observe(self) -> dict[str, np.ndarray]:
         return {
-            "image": self.env.camera_image() if self.env.frames else self._black,
+            "image": self.env.camera_image() if self.env.frames else self._black(),
             "state": self.env.ego_state(),
             "objects": self.env.visible_road_users(),
         }

@@ -155,12 +155,14 @@ def test_without_frames_the_image_is_black_and_the_episode_the_same(env_id):
     for frames in (True, False):
         env = gym.make(env_id, blind_spot="road_users", frames=frames)
         obs, _ = env.reset(seed=11)
-        steps, done = [], False
+        steps, done, previous = [], False, obs
         while not done:
             action = np.array([0.4 if env_id == IDS[1] else 0.1 * np.sin(len(steps))], np.float32)
             obs, reward, terminated, truncated, _ = env.step(action)
             steps.append((obs["state"], obs["objects"], reward, obs["image"].any()))
             done = terminated or truncated
+            assert not np.shares_memory(obs["image"], previous["image"])
+            previous = obs
         runs.append(steps)
     drawn, black = runs
     assert len(drawn) == len(black) > 5
