@@ -83,12 +83,8 @@ class RecordConfig:
 def record(config: RecordConfig) -> dict:
     _check(config)
     guide = guide_of(config)
-    env = make_training_env(
-        config.scenario, config.density, config.rear_vacancy, config.density_low
-    )
+    env = _recording_env(config)
     base = env.unwrapped
-    if config.duration is not None:
-        base.config["duration"] = float(config.duration)
     root = Path(config.dataset)
     repo_id = config.repo_id or f"local/{root.name}"
     fps = base.config["policy_frequency"]
@@ -111,6 +107,15 @@ def record(config: RecordConfig) -> dict:
         if (root / "meta" / "info.json").exists():
             write_card(root, config.scenario, base.TASK)
     return {**stats, "dataset": str(root), "log": str(log.path)}
+
+
+def _recording_env(config: RecordConfig):
+    env = make_training_env(
+        config.scenario, config.density, config.rear_vacancy, config.density_low
+    )
+    if config.duration is not None:
+        env.unwrapped.config["duration"] = float(config.duration)
+    return env
 
 
 def _check(config: RecordConfig) -> None:
@@ -167,10 +172,14 @@ def _driven_here(config, env, guide, first: int, stats: dict) -> Iterator[tuple]
     """Episodes driven in this process, ``(frames, summary, log messages)``; a discarded
     episode is driven again with its seed."""
     while stats["episodes"] < config.episodes:
-        episode = first + stats["episodes"]
-        collected = HeldLog(None)
-        frames, summary = run_episode(env, guide, episode, config.seed + episode, log=collected)
-        yield frames, summary, collected.messages
+        yield _drive(env, guide, config, first + stats["episodes"])
+
+
+def _drive(env, guide, config: RecordConfig, episode: int) -> tuple:
+    """One episode with its seed: ``(frames, summary, the MCAP messages it logged)``."""
+    collected = HeldLog(None)
+    frames, summary = run_episode(env, guide, episode, config.seed + episode, log=collected)
+    return frames, summary, collected.messages
 
 
 def _driven_in_workers(config, first: int) -> Iterator[tuple]:
@@ -188,12 +197,10 @@ def _start_worker(config: RecordConfig, parent: int) -> None:
     _die_with(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the recorder's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    env = make_training_env(
-        config.scenario, config.density, config.rear_vacancy, config.density_low
-    )
-    if config.duration is not None:
-        env.unwrapped.config["duration"] = float(config.duration)
-    _WORKER.update(config=config, env=env, guide=guide_of(config))
+    _WORKER.update(config=config, env=_recording_env(config), guide=guide_of(config))
+
+
+PR_SET_PDEATHSIG = 1
 
 
 def _die_with(parent: int) -> None:
@@ -208,16 +215,8 @@ def _die_with(parent: int) -> None:
         os._exit(1)
 
 
-PR_SET_PDEATHSIG = 1
-
-
 def _drive_one(episode: int) -> tuple:
-    collected = HeldLog(None)
-    config = _WORKER["config"]
-    frames, summary = run_episode(
-        _WORKER["env"], _WORKER["guide"], episode, config.seed + episode, log=collected
-    )
-    return frames, summary, collected.messages
+    return _drive(_WORKER["env"], _WORKER["guide"], _WORKER["config"], episode)
 
 
 def _report(summary, verdict: str, guide) -> None:

@@ -463,22 +463,15 @@ class DrivingScenario(AbstractEnv):
         w, h = self.camera.width, self.camera.height
         return int(x0 * w), int(y0 * h), int(x1 * w), int(y1 * h)
 
-    def _render_camera(self, road_users: bool = True) -> np.ndarray:
-        """One frame of the camera; ``road_users=False`` draws the road with the ego alone."""
-        vehicles, objects = self.road.vehicles, self.road.objects
-        if not road_users:
-            self.road.vehicles, self.road.objects = [self.vehicle], []
-        try:
-            self._camera_viewer.display()
-            return self._camera_viewer.get_image()
-        finally:
-            self.road.vehicles, self.road.objects = vehicles, objects
+    def _render_camera(self) -> np.ndarray:
+        """One frame of the camera, as highway-env's viewer draws it."""
+        self._camera_viewer.display()
+        return self._camera_viewer.get_image()
 
     def _render_camera_and_road(self) -> tuple[np.ndarray, np.ndarray]:
-        """The frame and the frame with the ego alone on the road (``_render_camera`` with and
-        without road users), drawing the road once: the road's lanes and markings are most of a
-        frame's cost, and the road users are drawn on a copy of it in the order
-        ``EnvViewer.display`` draws them."""
+        """The frame, and the frame with the ego alone on the road, drawing the road once: the
+        road's lanes and markings are most of a frame's cost, and the road users are drawn on a
+        copy of it in the order ``EnvViewer.display`` draws them."""
         viewer = self._camera_viewer
         surface = viewer.sim_surface
         surface.move_display_window_to(viewer.window_position())
