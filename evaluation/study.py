@@ -107,16 +107,18 @@ LEFT_TURN_RECIPE = (
     "--surrogate.label_every_step=true",
     "--surrogate.danger_only=true",
     "--refit.every=50",
-    "--refit.steps=12000",
-    "--refit.scratch=true",
-    "--updates_per_step=0.25",
+    "--refit.steps=4000",
+    "--refit.final_steps=12000",
+    "--refit.final_scratch=true",
+    "--updates_per_step=0.1",
     "--unguided_episodes=0",
 )
 """The demo's guided fine-tuning on the left turn: the surrogate takes over only in danger and
 labels every step, so the agent drives into its own mistakes, labelled; every 50 episodes the
-actor is cloned afresh on the demonstrations and every label (DAgger's fit); a quarter of TD3's
-updates and no unguided tail, whose updates changed nothing measurable here
-(docs/experiments.md, sessions 18-20)."""
+actor is cloned again on the demonstrations and every label (DAgger's fit), from its current
+weights for 4000 steps, and after the last guided episode afresh for 12000 (the actor the run
+delivers); one TD3 update per ten steps and no unguided tail, whose updates changed nothing
+measurable here (docs/experiments.md, sessions 18-22)."""
 
 PROFILES = {
     "paper": Profile(demos=20, bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,

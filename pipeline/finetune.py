@@ -328,8 +328,13 @@ def checked_config(config: FinetuneConfig) -> tuple[FinetuneConfig, Method]:
     if config.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {config.episodes}")
     method = METHODS[config.method]
-    if config.refit.every < 0 or config.refit.steps < 1:
-        raise ValueError("--refit.every must be >= 0 and --refit.steps >= 1")
+    final_steps = config.refit.final_steps
+    if (
+        config.refit.every < 0
+        or config.refit.steps < 1
+        or (final_steps is not None and final_steps < 1)
+    ):
+        raise ValueError("--refit.every must be >= 0, --refit.steps and --refit.final_steps >= 1")
     if config.refit.every and not method.guidance:
         raise ValueError(f"--refit.every needs a guide's labels; {config.method} has no guide")
     check_training_seed(episode_seed(config.seed, 0), config.episodes)
@@ -528,7 +533,9 @@ class OnlineLoop:
         config = self.config
         t0 = time.perf_counter()
         seed = 1000 * config.seed + progress.refits
-        result = refit(self.learner, self.labels.transitions(), config.refit, seed)
+        final = progress.refits + 1 == self.refits_due(config.episodes)
+        settings = config.refit.for_refit(final)
+        result = refit(self.learner, self.labels.transitions(), settings, seed)
         self.timing["refit_s"] += time.perf_counter() - t0
         for key, value in result.items():
             self.session.board.add_scalar(f"refit/{key}", value, progress.episodes)

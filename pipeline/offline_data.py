@@ -17,6 +17,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.dataset import Frame, episode_columns
@@ -110,13 +111,13 @@ def load_transitions(
         raise ValueError(f"{root} was not recorded by pta-rlhg: no intervention flags")
     if observation == "objects":
         check_object_features(root, dataset.meta.features)
-    table = dataset.hf_dataset.with_format("numpy")
-    episode = np.asarray(table["episode_index"]).reshape(-1).astype(np.int64)
-    order = np.lexsort((np.asarray(table["frame_index"]).reshape(-1), episode))
+    table = dataset.hf_dataset.data
+    episode = arrow_column(table, "episode_index").astype(np.int64)
+    order = np.lexsort((arrow_column(table, "frame_index"), episode))
     episode = episode[order]
 
     def column(name: str) -> np.ndarray:
-        return np.asarray(table[name])[order]
+        return arrow_column(table, name, tuple(dataset.meta.features[name]["shape"]))[order]
 
     def optional(name: str) -> np.ndarray | None:
         """A column that datasets recorded before it existed lack (assemble's default then)."""
@@ -209,6 +210,24 @@ def assemble(
         .astype(bool),
         episode_index=np.asarray(episode, np.int64),
     )
+
+
+def arrow_column(table, name: str, shape: tuple[int, ...] = ()) -> np.ndarray:
+    """A numeric column of a dataset's Arrow table as one array: ``(N,)`` for scalars (``shape``
+    ``()`` or ``(1,)``), else ``(N, *shape)``. Read from Arrow's buffers directly: ``datasets``'
+    numpy formatting converts row by row (18 s against a fraction of a second for the 100
+    left-turn demonstrations' object rows)."""
+    values = table.column(name).combine_chunks()
+    rows = len(values)
+    if isinstance(values, pa.ExtensionArray):
+        values = values.storage
+    while pa.types.is_list(values.type) or pa.types.is_fixed_size_list(values.type):
+        values = values.flatten()
+    flat = values.to_numpy(zero_copy_only=False)
+    item = () if tuple(shape) in ((), (1,)) else tuple(shape)
+    if flat.size != rows * int(np.prod(item)):
+        raise ValueError(f"column {name} holds {flat.size} values, not {rows} x {item}")
+    return flat.reshape(rows, *item)
 
 
 def decode_images(column) -> np.ndarray:

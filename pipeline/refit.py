@@ -11,7 +11,7 @@ Adam moments are cleared (they belong to the weights before).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -40,6 +40,19 @@ class RefitConfig:
     scratch: bool = False
     """Start each refit from freshly initialised weights (DAgger's new policy each round), not
     from the current actor."""
+    final_steps: int | None = None
+    """Steps of the run's last refit, whose actor the run delivers (default - ``steps``): the
+    refits before it only steer which states the next episodes label, and can be shorter."""
+    final_scratch: bool | None = None
+    """Whether the run's last refit starts from fresh weights (default - ``scratch``)."""
+
+    def for_refit(self, final: bool) -> RefitConfig:
+        """The settings of one refit: the last one's where they are set."""
+        if not final:
+            return self
+        steps = self.steps if self.final_steps is None else self.final_steps
+        scratch = self.scratch if self.final_scratch is None else self.final_scratch
+        return replace(self, steps=steps, scratch=scratch)
 
 
 class LabelStore:
@@ -68,7 +81,8 @@ class LabelStore:
 def refit(learner, labels: Transitions, config: RefitConfig, seed: int) -> dict:
     """Fit ``learner.actor`` to ``labels`` for ``config.steps`` steps; the target actor follows
     and the actor optimizer's moments are cleared. Returns the mean loss of the last tenth of
-    the steps (``refit_loss``) and the labelled samples (``refit_samples``)."""
+    the steps (``refit_loss``), the labelled samples (``refit_samples``) and the steps taken
+    (``refit_steps``)."""
     actor = learner.actor
     if config.scratch:
         torch.manual_seed(seed)
@@ -87,4 +101,8 @@ def refit(learner, labels: Transitions, config: RefitConfig, seed: int) -> dict:
     actor.eval()
     learner.actor_target.load_state_dict(actor.state_dict())
     learner.actor_optimizer.state.clear()
-    return {"refit_loss": float(np.mean(losses[-tail:])), "refit_samples": len(labels)}
+    return {
+        "refit_loss": float(np.mean(losses[-tail:])),
+        "refit_samples": len(labels),
+        "refit_steps": config.steps,
+    }

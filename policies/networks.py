@@ -93,16 +93,56 @@ class TransformerBlock(nn.Module):
         self.out = nn.Linear(d_model, d_model)
         self.mlp = mlp([d_model, ff_dim, d_model])
 
-    def forward(self, tokens: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
-        """``(B, M, D)`` -> ``(B, M, D)``; ``present`` (B, M) bool: the tokens that may be
-        attended to (all when None)."""
+    def split_heads(self, qkv: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(B, M, 3D)`` projections -> query, key and value, each ``(B, heads, M, d_k)``."""
+        batch, count, width = qkv.shape
+        return qkv.view(batch, count, 3, self.heads, width // (3 * self.heads)).permute(
+            2, 0, 3, 1, 4
+        )
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """``(B, M, D)`` -> ``(B, M, D)``, every token attending to every token."""
         batch, count, width = tokens.shape
-        qkv = self.qkv(self.norm(tokens)).view(batch, count, 3, self.heads, width // self.heads)
-        query, key, value = qkv.permute(2, 0, 3, 1, 4)  # each (B, heads, M, d_k)
-        mask = None if present is None else present[:, None, None, :]
-        attended = F.scaled_dot_product_attention(query, key, value, attn_mask=mask)
-        attended = attended.transpose(1, 2).reshape(batch, count, width)
-        return self.mlp(self.out(attended)) + tokens
+        query, key, value = self.split_heads(self.qkv(self.norm(tokens)))
+        attended = F.scaled_dot_product_attention(query, key, value)
+        return self.mlp(self.out(attended.transpose(1, 2).reshape(batch, count, width))) + tokens
+
+    def forward_packed(self, packed: torch.Tensor, layout: TokenLayout) -> torch.Tensor:
+        """The block on the present tokens only, ``(P, D)`` -> ``(P, D)`` (see
+        :class:`TokenLayout`): the same outputs as on the padded batch with its empty tokens
+        masked out as keys, for the work of the present tokens alone."""
+        query, key, value = self.split_heads(layout.unpack(self.qkv(self.norm(packed)), 0.0))
+        scale = query.shape[-1] ** -0.5
+        weights = torch.softmax(query @ key.transpose(-1, -2) * scale + layout.key_bias, dim=-1)
+        attended = layout.pack((weights @ value).transpose(1, 2))
+        return self.mlp(self.out(attended)) + packed
+
+
+class TokenLayout:
+    """Where the present tokens of a padded ``(B, M)`` batch of road-user tokens sit.
+
+    Scenes show a few road users of the ``M`` rows a batch pads to (about a third of the rows
+    on the left turn are present): the token-wise layers (norm, projections, MLP) run on the
+    ``(P, D)`` matrix of the present tokens only, and attention on the padded ``(B, M)`` grid
+    with the empty keys masked. The attention is written out as matrix products: at a dozen
+    tokens they are cheaper on a CPU than the fused kernel (docs/benchmarks.md).
+    """
+
+    def __init__(self, present: torch.Tensor) -> None:
+        """``present``: ``(B, M)`` bool, the tokens that exist (each row has at least one)."""
+        self.batch, self.count = present.shape
+        self.index = present.reshape(-1).nonzero().squeeze(1)
+        bias = torch.zeros(present.shape, dtype=torch.float32, device=present.device)
+        self.key_bias = bias.masked_fill(~present, float("-inf"))[:, None, None, :]
+
+    def pack(self, tokens: torch.Tensor) -> torch.Tensor:
+        """``(B, M, C)`` -> ``(P, C)``: the present tokens, in row-major order."""
+        return tokens.reshape(self.batch * self.count, -1).index_select(0, self.index)
+
+    def unpack(self, packed: torch.Tensor, fill: float) -> torch.Tensor:
+        """``(P, C)`` -> ``(B, M, C)``, the empty tokens set to ``fill``."""
+        padded = packed.new_full((self.batch * self.count, packed.shape[-1]), fill)
+        return padded.index_copy(0, self.index, packed).view(self.batch, self.count, -1)
 
 
 class Actor(nn.Module):
@@ -193,12 +233,12 @@ class RoadUserEncoder(nn.Module):
         count = int(used.max()) + 1 if len(used) else 0
         ego, users = rows[:, :1], rows[:, 1 : 1 + count]
         beside = torch.cat([users, ego.expand_as(users)], dim=-1)
-        tokens = torch.cat([self.ego(ego), self.user(beside)], dim=1)
         ego_present = torch.ones_like(ego[..., 0], dtype=torch.bool)
-        present = torch.cat([ego_present, users[..., -1] >= 0], dim=1)
+        layout = TokenLayout(torch.cat([ego_present, users[..., -1] >= 0], dim=1))
+        tokens = layout.pack(torch.cat([self.ego(ego), self.user(beside)], dim=1))
         for block in self.blocks:
-            tokens = block(tokens, present)
-        return tokens.masked_fill(~present[..., None], float("-inf")).amax(dim=1)
+            tokens = block.forward_packed(tokens, layout)
+        return layout.unpack(tokens, float("-inf")).amax(dim=1)
 
 
 class ObjectActor(nn.Module):

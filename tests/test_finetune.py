@@ -249,6 +249,8 @@ def test_refits_come_every_k_guided_episodes_and_survive_a_kill_before_their_che
         "--unguided_episodes=1",
         "--refit.every=1",
         "--refit.steps=5",
+        "--refit.final_steps=9",
+        "--refit.final_scratch=true",
         "--refit.batch_size=8",
         "--learning_starts=32",
         "--td3.batch_size=16",

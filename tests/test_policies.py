@@ -18,7 +18,8 @@ from policies import (
     make_actor,
     save_pretrained,
 )
-from policies.networks import TransformerBlock, to_pixels
+from policies.config import OBJECT_COLUMNS
+from policies.networks import RoadUserEncoder, TransformerBlock, to_pixels
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -84,6 +85,33 @@ def test_transformer_block_follows_eq_2_to_4():
     multi_head = block.out(torch.cat(heads, dim=-1))  # concat(head_1..h) W^O
     expected = block.mlp(multi_head) + tokens  # Eq. 4
     torch.testing.assert_close(block(tokens), expected)
+
+
+def test_road_users_are_encoded_from_the_present_rows_alone():
+    torch.manual_seed(0)
+    encoder = RoadUserEncoder(d_model=16, heads=4, ff_dim=32, layers=2)
+    rows = torch.randn(5, 1 + 6, OBJECT_COLUMNS)
+    rows[..., -1] = rows[..., -1].abs()
+    for sample, absent in enumerate([[], [1], [2, 3, 5], [1, 2, 3, 4, 5, 6], [6]]):
+        rows[sample, absent, -1] = -1.0  # empty rows, also between present ones
+    present = rows[:, :, -1] >= 0
+    present[:, 0] = True  # the ego's row
+    ego, users = rows[:, :1], rows[:, 1:]
+    tokens = torch.cat(
+        [encoder.ego(ego), encoder.user(torch.cat([users, ego.expand_as(users)], -1))], 1
+    )
+    for block in encoder.blocks:  # Eq. 2-4 on the padded tokens, empty keys masked out
+        query, key, value = block.split_heads(block.qkv(block.norm(tokens)))
+        mask = present[:, None, None, :]
+        attended = F.scaled_dot_product_attention(query, key, value, attn_mask=mask)
+        tokens = block.mlp(block.out(attended.transpose(1, 2).reshape(5, 7, 16))) + tokens
+    expected = tokens.masked_fill(~present[..., None], float("-inf")).amax(dim=1)
+    torch.testing.assert_close(encoder(rows), expected)
+    other = rows.clone()
+    other[~present] = torch.randn(int((~present).sum()), OBJECT_COLUMNS).abs().neg()
+    longer = torch.cat([rows, torch.full((5, 3, OBJECT_COLUMNS), -1.0)], dim=1)
+    torch.testing.assert_close(encoder(other), expected)
+    torch.testing.assert_close(encoder(longer), expected)
 
 
 def test_twin_critics_share_no_weights():

@@ -74,6 +74,27 @@ def test_a_scratch_refit_does_not_depend_on_the_weights_it_starts_from():
         torch.testing.assert_close(first[name], second[name])
 
 
+def test_the_last_refit_takes_its_own_steps_and_fresh_weights():
+    rng = np.random.default_rng(2)
+    config = RefitConfig(steps=3, batch_size=8, final_steps=7, final_scratch=True)
+    assert config.for_refit(final=False) == config
+    shape = (16, *objects_learner().actor.config.state_shape)
+    labels = transitions(rng.normal(0.0, 0.3, size=shape).astype(np.float32), 0.3, labelled=True)
+    weights = {}
+    for final in (False, True):
+        learners = [objects_learner(seed) for seed in (0, 1)]
+        steps = [
+            refit(learner, labels, config.for_refit(final), seed=7)["refit_steps"]
+            for learner in learners
+        ]
+        assert steps == ([7, 7] if final else [3, 3])
+        weights[final] = [learner.actor.state_dict() for learner in learners]
+    warm, fresh = weights[False], weights[True]
+    assert not torch.equal(warm[0]["decoder.0.weight"], warm[1]["decoder.0.weight"]), "warm starts"
+    for name in fresh[0]:
+        torch.testing.assert_close(fresh[0][name], fresh[1][name])
+
+
 def test_an_empty_label_store_says_so():
     with pytest.raises(ValueError, match="no labelled states"):
         LabelStore().transitions()
