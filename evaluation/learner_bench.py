@@ -4,7 +4,9 @@
 
 A BC step is actor forward + backward + Adam on the MSE to a target action (Eq. 5-6). A TD3
 update is one :meth:`TD3Learner.update` (both critics, the delayed actor step every second call,
-soft target update) on a fixed random batch with some interventions. Each timed run lasts about
+soft target update) on a fixed random batch with some interventions (the object-level actor's,
+with ``--objects_dataset``, a batch of a recorded dataset's steps: its cost depends on how many
+road users are in view). Each timed run lasts about
 ``seconds``; runs are interleaved (PTA BC, PTA TD3, CNN BC, CNN TD3, then again) so that machine
 noise hits all alike, and the table reports the median of ``repeats`` runs.
 """
@@ -24,6 +26,7 @@ import draccus
 import torch
 import torch.nn.functional as F
 
+from pipeline.offline_data import load_transitions
 from pipeline.protocol import policy_options
 from policies.config import PolicyConfig
 from policies.cpu import keep_freed_memory
@@ -43,6 +46,10 @@ class LearnerBenchConfig:
     """Apply :func:`policies.cpu.keep_freed_memory` first, as the training programs do."""
     json: str | None = "outputs/bench/learner.json"
     """Where to write the results (None - print only)."""
+    objects_dataset: str | None = None
+    """A recorded dataset with object-level states (e.g. ``datasets/study-demo/left_turn-demos``):
+    the objects row then times a batch of its steps, with as many road users in view as the
+    scenes had, instead of random states with ``OBJECTS_PRESENT`` in every one."""
 
 
 OBJECTS_PRESENT = 11
@@ -121,6 +128,20 @@ def bc_step(actor: Actor, batch: dict) -> Callable[[], None]:
     return step
 
 
+def dataset_batch(data, size: int, generator: torch.Generator) -> dict:
+    """A replay batch of ``size`` recorded steps (:class:`pipeline.offline_data.Transitions`)."""
+    rows = torch.randint(0, len(data), (size,), generator=generator).numpy()
+    return {
+        "state": torch.from_numpy(data.state[rows]),
+        "next_state": torch.from_numpy(data.next_state[rows]),
+        "action": torch.from_numpy(data.action[rows]),
+        "reward": torch.from_numpy(data.reward[rows]),
+        "done": torch.from_numpy(data.done[rows]).float(),
+        "is_intervention": torch.from_numpy(data.is_intervention[rows]).float(),
+        "weight": torch.ones(size),
+    }
+
+
 def default_configs() -> dict[str, PolicyConfig]:
     """Both pixel actors on each scenario's frame (the left turn's is 160x90), and the
     object-level actor."""
@@ -142,14 +163,21 @@ def bench_learner(
     batch: int = 128,
     seconds: float = 2.5,
     configs: dict[str, PolicyConfig] | None = None,
+    objects_data=None,
 ) -> list[dict]:
-    """One row per actor kind: median BC samples/s and TD3 updates/s over ``repeats`` runs."""
+    """One row per actor kind: median BC samples/s and TD3 updates/s over ``repeats`` runs
+    (the object-level actor's on a batch of ``objects_data``'s steps where given)."""
     configs = configs or default_configs()
     generator = torch.Generator().manual_seed(0)
-    steps = {}
+    steps, present = {}, {}
     for name, config in configs.items():
         torch.manual_seed(0)
-        data = random_batch(config, batch, generator)
+        if config.observation == "objects" and objects_data is not None:
+            data = dataset_batch(objects_data, batch, generator)
+        else:
+            data = random_batch(config, batch, generator)
+        if config.observation == "objects":
+            present[name] = float((data["state"][:, 1:, -1] >= 0).sum(1).float().mean())
         learner = TD3Learner(make_actor(config), make_critic(config), TD3Config(batch_size=batch))
         steps[name] = (bc_step(make_actor(config), data), lambda ln=learner, d=data: ln.update(d))
     runs: dict[str, dict[str, list[Run]]] = {name: {"bc": [], "td3": []} for name in configs}
@@ -164,7 +192,9 @@ def bench_learner(
         rows.append(
             {
                 "actor": name,
-                "tokens": config.tokens if config.observation == "frames" else OBJECTS_PRESENT + 1,
+                "tokens": config.tokens
+                if config.observation == "frames"
+                else round(1 + present[name], 1),
                 "d_model": config.d_model,
                 "bc_samples_per_s": batch * statistics.median(run.calls_per_s for run in bc),
                 "td3_updates_per_s": statistics.median(run.calls_per_s for run in td3),
@@ -189,7 +219,7 @@ def format_table(rows: list[dict]) -> str:
     ]
     for row in rows:
         lines.append(
-            f"| {row['actor']} | {row['tokens']} x {row['d_model']} | "
+            f"| {row['actor']} | {row['tokens']:g} x {row['d_model']} | "
             f"{row['bc_samples_per_s']:.0f} | {row['td3_updates_per_s']:.1f} | "
             f"{row['td3_page_faults_per_update']:.0f} |"
         )
@@ -200,7 +230,10 @@ def main() -> None:
     config = draccus.parse(config_class=LearnerBenchConfig)
     if config.keep_freed_memory:
         keep_freed_memory()
-    rows = bench_learner(config.repeats, config.batch, config.seconds)
+    objects_data = None
+    if config.objects_dataset:
+        objects_data = load_transitions(config.objects_dataset, observation="objects")
+    rows = bench_learner(config.repeats, config.batch, config.seconds, objects_data=objects_data)
     print(
         f"learner throughput, batch {config.batch}, {torch.get_num_threads()} threads, "
         f"keep_freed_memory={config.keep_freed_memory}, "

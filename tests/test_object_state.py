@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import scenarios
+from evaluation.learner_bench import OBJECTS_PRESENT, bench_learner
 from evaluation.report import discover
 from pipeline.agent import PolicyAgent
 from pipeline.dataset import features_for
@@ -239,3 +240,13 @@ def test_a_visible_demonstrator_predicts_only_from_what_frames_show():
     with pytest.raises(ValueError, match="prediction must be one of"):
         LeftTurnExpert(prediction="psychic")
     env.close()
+
+
+def test_the_learner_bench_times_the_object_actor_on_recorded_states(demos, one_thread):
+    data = load_transitions(demos, observation="objects")
+    config = PolicyConfig(kind="objects", scenario="left_turn", d_model=32, layers=1)
+    (row,) = bench_learner(1, 16, 0.05, configs={"objects": config}, objects_data=data)
+    in_view = (data.state[:, 1:, -1] >= 0).sum(1)
+    assert in_view.mean() < OBJECTS_PRESENT - 3, "recorded scenes show fewer than the random ones"
+    assert in_view.min() <= row["tokens"] - 1 < OBJECTS_PRESENT
+    assert row["bc_samples_per_s"] > 0 and row["td3_updates_per_s"] > 0
