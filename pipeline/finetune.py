@@ -683,6 +683,11 @@ def _resume(config, learner, buffer, penalty, run_id, rng, labels) -> Progress:
         s for s in episode_summaries(dataset) if s.get("run") == run_id
     ]  # what this run appended
     steps = int(state["steps"]) if state is not None else 0
+    if state is not None and state["episodes"] > 0 and not ours:
+        raise ValueError(
+            f"{dataset} holds none of the episodes of the run in {out} (runs are known by their "
+            "folder's path: resume a moved run where it was, or start a new one)"
+        )
     data = load_transitions(dataset, observation=config.observation) if ours else None
     if ours:
         mask = np.isin(data.episode_index, sorted(s["index"] for s in ours))

@@ -161,6 +161,12 @@ def test_resume_rebuilds_the_row_of_an_episode_that_reached_only_the_dataset(set
     for key in ("return", "shaped_return", "distance"):
         assert float(rebuilt[key]) == pytest.approx(float(original[key]), abs=1e-4), key
     assert rebuilt["updates"] == ""  # the learner's columns of a rebuilt row are unknown
+    moved = tmp_path / "moved"
+    out.rename(moved)  # its episodes in the dataset are known by the old path
+    with pytest.raises(ValueError, match="holds none of the episodes of the run") as error:
+        finetune(FinetuneConfig(**{**options, "out": str(moved)}, episodes=5, resume=True))
+    assert "\n" not in str(error.value)
+    assert dataset_episodes(dataset) == 4, "nothing appended"
 
 
 @pytest.mark.parametrize("name", ["pta-rlhg", "pa-rlhg"])
