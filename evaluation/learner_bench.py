@@ -47,8 +47,8 @@ class LearnerBenchConfig:
     json: str | None = "outputs/bench/learner.json"
     """Where to write the results (None - print only)."""
     objects_dataset: str | None = None
-    """A recorded dataset with object-level states (e.g. ``datasets/study-demo/left_turn-demos``):
-    the objects row then times a batch of its steps, with as many road users in view as the
+    """A recorded dataset with object-level states, e.g. ``datasets/study-demo/left_turn-demos``.
+    The objects row then times a batch of its steps, with as many road users in view as the
     scenes had, instead of random states with ``OBJECTS_PRESENT`` in every one."""
 
 

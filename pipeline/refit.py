@@ -41,7 +41,7 @@ class RefitConfig:
     """Start each refit from freshly initialised weights (DAgger's new policy each round), not
     from the current actor."""
     final_steps: int | None = None
-    """Steps of the run's last refit, whose actor the run delivers (default - ``steps``): the
+    """Steps of the run's last refit, whose actor the run delivers (default - ``steps``). The
     refits before it only steer which states the next episodes label, and can be shorter."""
     final_scratch: bool | None = None
     """Whether the run's last refit starts from fresh weights (default - ``scratch``)."""
