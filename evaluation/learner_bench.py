@@ -23,11 +23,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import draccus
+import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pipeline.finetune import add_to_buffer
 from pipeline.offline_data import load_transitions
 from pipeline.protocol import policy_options
+from pipeline.replay import ReplayBuffer
 from policies.config import PolicyConfig
 from policies.cpu import keep_freed_memory
 from policies.networks import Actor, make_actor, make_critic
@@ -128,18 +131,14 @@ def bc_step(actor: Actor, batch: dict) -> Callable[[], None]:
     return step
 
 
-def dataset_batch(data, size: int, generator: torch.Generator) -> dict:
-    """A replay batch of ``size`` recorded steps (:class:`pipeline.offline_data.Transitions`)."""
-    rows = torch.randint(0, len(data), (size,), generator=generator).numpy()
-    return {
-        "state": torch.from_numpy(data.state[rows]),
-        "next_state": torch.from_numpy(data.next_state[rows]),
-        "action": torch.from_numpy(data.action[rows]),
-        "reward": torch.from_numpy(data.reward[rows]),
-        "done": torch.from_numpy(data.done[rows]).float(),
-        "is_intervention": torch.from_numpy(data.is_intervention[rows]).float(),
-        "weight": torch.ones(size),
-    }
+def dataset_batch(data, config: PolicyConfig, size: int, seed: int = 0) -> dict:
+    """A replay batch of ``size`` recorded steps (:class:`pipeline.offline_data.Transitions`),
+    drawn as fine-tuning draws them: through the replay buffer it fills."""
+    buffer = ReplayBuffer(
+        len(data), state_shape=config.state_shape, state_dtype=np.float32, seed=seed
+    )
+    add_to_buffer(buffer, data, penalty=None)
+    return {key: torch.from_numpy(value) for key, value in buffer.sample(size).items()}
 
 
 def default_configs() -> dict[str, PolicyConfig]:
@@ -173,7 +172,7 @@ def bench_learner(
     for name, config in configs.items():
         torch.manual_seed(0)
         if config.observation == "objects" and objects_data is not None:
-            data = dataset_batch(objects_data, batch, generator)
+            data = dataset_batch(objects_data, config, batch)
         else:
             data = random_batch(config, batch, generator)
         if config.observation == "objects":
