@@ -7,6 +7,10 @@ from typing import Protocol
 
 import numpy as np
 
+SPEED_LABELS = 4
+"""The most counterfactual speed labels a step carries (``GuideDecision.speed_labels``; the
+datasets' ``complementary_info.speed_labels`` has this many rows)."""
+
 
 @dataclass(frozen=True)
 class GuideDecision:
@@ -23,6 +27,9 @@ class GuideDecision:
     expert's action without its noise, at the steps it drives and (with ``label_every_step``)
     at those it leaves to the agent. None - a step it drives is labelled by ``action`` itself
     (a person's label is what they did), a step it leaves has no label."""
+    speed_labels: np.ndarray | None = None
+    """(K, 2) rows of (ego speed [m/s], action): what the guide would do in this scene at other
+    speeds of the ego (the surrogate's ``speed_offsets``; K <= ``SPEED_LABELS``). None - none."""
 
 
 class SessionEnded(KeyboardInterrupt):

@@ -5,11 +5,11 @@ Not a person: everything that reports its interventions says "surrogate".
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from guides.base import GuideDecision
+from guides.base import SPEED_LABELS, GuideDecision
 from scenarios.base import STATE_FIELDS
 from scenarios.experts import PERCEPTIONS, make_expert
 
@@ -29,6 +29,10 @@ show (``LeftTurnExpert``'s ``visible`` prediction) and keeping wider margins (4 
 2.5 m to pedestrians), so that its go/wait decisions follow from the frames, with room for a
 learner's errors."""
 SURROGATE_STYLE = {"overtake": "standard", "left_turn": "cautious"}
+SURROGATE_SPEED_OFFSETS = {"left_turn": (-3.0, -1.5, 1.5, 3.0)}
+"""The counterfactual speed labels each scenario's surrogate gives by default [m/s offsets]:
+the left turn's pedal (docs/experiments.md, session 23); none on overtaking, whose expert
+steers."""
 """The surrogate's style by default (``auto``)."""
 
 
@@ -86,6 +90,12 @@ class SurrogateConfig:
     mistakes take it (DART and ChauffeurNet's perturbations, correlated over time). 0 - off."""
     perturbation_steps: int = 10
     """How long a perturbation lasts [steps of 0.2 s]."""
+    speed_offsets: list[float] | None = None
+    """Counterfactual labels (the left turn) - at every step it labels, also say what its expert
+    would do in the same scene at the ego's speed plus each offset [m/s] (clipped to the ego's
+    range; at most ``SPEED_LABELS`` offsets), so that cloning learns how the pedal depends on
+    the speed from states a few m/s faster or slower than the ones driven. None - the
+    scenario's (``SURROGATE_SPEED_OFFSETS``); [] - none. A script can; a person cannot."""
     seed: int = 0
     """Seed of the noise, fatigue and perturbation draws; each episode draws from its own stream
     (``seed``, episode index), so that an episode is the same whichever episodes came before it
@@ -124,6 +134,14 @@ class SurrogateHuman:
             raise ValueError(
                 f"perturbation_steps must be at least 1, got {self.config.perturbation_steps}"
             )
+        offsets = self.config.speed_offsets
+        self.speed_offsets = tuple(
+            SURROGATE_SPEED_OFFSETS.get(scenario, ()) if offsets is None else offsets
+        )
+        if len(self.speed_offsets) > SPEED_LABELS:
+            raise ValueError(f"speed_offsets takes at most {SPEED_LABELS} offsets")
+        if self.speed_offsets and scenario != "left_turn":
+            raise ValueError("speed_offsets label the left turn's pedal; overtaking steers")
         self.expert = make_expert(scenario, perception=perception, **STYLES[style])
         self.reset(0)
 
@@ -144,6 +162,8 @@ class SurrogateHuman:
             settings["label_every_step"] = True
         if c.danger_only:
             settings["danger_only"] = True
+        if self.speed_offsets:
+            settings["speed_offsets"] = list(self.speed_offsets)
         if c.perturbation_rate > 0:
             settings["perturbation_rate"] = c.perturbation_rate
             settings["perturbation_steps"] = c.perturbation_steps
@@ -174,6 +194,26 @@ class SurrogateHuman:
         return np.clip(action + noise, -1.0, 1.0).astype(np.float32)
 
     def __call__(self, env, agent_action: np.ndarray | None) -> GuideDecision:
+        decision = self._decide(env, agent_action)
+        if self.speed_offsets and (decision.takeover or decision.label is not None):
+            decision = replace(decision, speed_labels=self.speed_labels(env))
+        return decision
+
+    def speed_labels(self, env) -> np.ndarray:
+        """(K, 2) rows of (speed, pedal): its expert's pedal in this scene at the ego's speed
+        plus each of ``speed_offsets``, clipped to [0, the ego's top speed]; speeds within 0.5
+        m/s of the ego's own or of another row's are given once or not at all."""
+        vehicle = env.unwrapped.vehicle
+        speeds = np.clip(vehicle.speed + np.asarray(self.speed_offsets), 0.0, vehicle.MAX_SPEED)
+        kept: list[float] = []
+        for v in np.unique(speeds):
+            if abs(v - vehicle.speed) >= 0.5 and (not kept or v - kept[-1] >= 0.5):
+                kept.append(float(v))
+        speeds = np.array(kept)
+        pedals = self.expert.pedals_at_speeds(env, speeds)
+        return np.stack([speeds, pedals], axis=1).astype(np.float32).reshape(-1, 2)
+
+    def _decide(self, env, agent_action: np.ndarray | None) -> GuideDecision:
         expert_action = self.expert(env)
         if agent_action is None:
             return self._demonstrate(expert_action)

@@ -21,6 +21,7 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import datasets
+from guides.base import SPEED_LABELS
 from pipeline.faults import kill_point
 from scenarios.base import ROAD_USER_FIELDS, ROAD_USER_ROWS, STATE_FIELDS
 
@@ -77,6 +78,11 @@ def features_for(scenario_action: str, image_shape: tuple[int, int, int] = (45, 
             "names": [scenario_action],
         },
         "complementary_info.is_labelled": flag,
+        "complementary_info.speed_labels": {
+            "dtype": "float32",
+            "shape": (SPEED_LABELS, 2),
+            "names": ["label", "field"],
+        },
         "complementary_info.collision": flag,
         "complementary_info.is_success": flag,
         "complementary_info.distance": scalar,
@@ -102,8 +108,12 @@ class Frame:
     """The guide's action or label for this state (default - ``action``)."""
     is_labelled: bool | None = None
     """The guide drove this step or labelled it (default - ``is_intervention``)."""
+    speed_labels: np.ndarray | None = None
+    """(``SPEED_LABELS``, 2) rows of (ego speed [m/s], the guide's action at that speed) in this
+    scene; a speed of -1 marks an empty row (default - none; see :func:`pad_speed_labels`)."""
 
     def __post_init__(self) -> None:
+        self.speed_labels = pad_speed_labels(self.speed_labels)
         if self.guide_action is None:
             self.guide_action = self.action
         if self.is_labelled is None:
@@ -123,11 +133,25 @@ class Frame:
             ),
             "complementary_info.guide_action": np.asarray(self.guide_action, np.float32).reshape(1),
             "complementary_info.is_labelled": np.array([self.is_labelled], bool),
+            "complementary_info.speed_labels": self.speed_labels,
             "complementary_info.collision": np.array([self.collision], bool),
             "complementary_info.is_success": np.array([self.is_success], bool),
             "complementary_info.distance": np.array([self.distance], np.float32),
             "task": task,
         }
+
+
+def pad_speed_labels(rows: np.ndarray | None) -> np.ndarray:
+    """A step's counterfactual speed labels (K, 2) as the dataset's fixed
+    (``SPEED_LABELS``, 2) float32 block, the empty rows at speed -1 (none: all empty)."""
+    block = np.zeros((SPEED_LABELS, 2), np.float32)
+    block[:, 0] = -1.0
+    if rows is not None:
+        rows = np.asarray(rows, np.float32).reshape(-1, 2)
+        if len(rows) > SPEED_LABELS:
+            raise ValueError(f"at most {SPEED_LABELS} speed labels per step, got {len(rows)}")
+        block[: len(rows)] = rows
+    return block
 
 
 def _parquet_files(root: Path) -> list[str]:
@@ -214,6 +238,7 @@ COLUMNS = {
     "policy_action": np.float32,
     "guide_action": np.float32,
     "is_labelled": bool,
+    "speed_labels": np.float32,
     "collision": bool,
     "is_success": bool,
     "distance": np.float32,
@@ -224,7 +249,7 @@ def episode_columns(frames: list[Frame]) -> dict[str, np.ndarray]:
     """One episode as column arrays (the journal's on-disk form)."""
     return {
         name: np.stack([np.asarray(getattr(f, name), dtype).reshape(-1) for f in frames])
-        if name not in ("image", "state", "objects")
+        if name not in ("image", "state", "objects", "speed_labels")
         else np.stack([np.asarray(getattr(f, name), dtype) for f in frames])
         for name, dtype in COLUMNS.items()
     }
@@ -235,10 +260,13 @@ def _labels(columns: dict[str, np.ndarray], i: int) -> dict:
     recorded (the frame's defaults then apply)."""
     if "guide_action" not in columns:
         return {}
-    return {
+    labels = {
         "guide_action": columns["guide_action"][i],
         "is_labelled": columns["is_labelled"][i].item(),
     }
+    if "speed_labels" in columns:
+        labels["speed_labels"] = columns["speed_labels"][i]
+    return labels
 
 
 def frames_from_columns(columns: dict[str, np.ndarray]) -> list[Frame]:

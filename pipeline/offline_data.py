@@ -12,7 +12,7 @@ per-item ``delta_timestamps`` path (``make bench``).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import cv2
@@ -20,10 +20,10 @@ import numpy as np
 import pyarrow as pa
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from pipeline.dataset import Frame, episode_columns
+from pipeline.dataset import Frame, episode_columns, pad_speed_labels
 from pipeline.writer import SUMMARIES
 from scenarios.base import STATE_FIELDS
-from scenarios.state import object_state, policy_state
+from scenarios.state import EGO_SCALES, object_state, policy_state
 
 OBSERVATIONS = ("frames", "objects")
 """What a policy state is made of: two stacked camera frames, or the object-level rows."""
@@ -57,12 +57,21 @@ class Transitions:
     """(N,) bool - the guide drove s_t or labelled it: the supervised term's samples."""
     episode_index: np.ndarray
     """(N,) int64 dataset episode of each step."""
+    speed_labels: np.ndarray | None = None
+    """(N, ``SPEED_LABELS``, 2) float32 the guide's counterfactual labels of s_t: rows of (ego
+    speed [m/s], its action at that speed), speed -1 in empty rows (None - a dataset without
+    them). Behaviour cloning turns them into states of their own (:func:`with_speed_labels`)."""
 
     def __len__(self) -> int:
         return len(self.action)
 
     def select(self, mask: np.ndarray) -> Transitions:
-        return Transitions(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
+        return Transitions(
+            **{
+                f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[mask]
+                for f in fields(self)
+            }
+        )
 
     def intervention_onsets(self) -> np.ndarray:
         """(N,) bool: the first step of each intervention (Eq. 16's penalty goes there)."""
@@ -72,10 +81,50 @@ class Transitions:
 
 
 def concatenate(parts: list[Transitions]) -> Transitions:
-    """The rows of ``parts``, one after another."""
-    return Transitions(
-        **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Transitions)}
+    """The rows of ``parts``, one after another (speed labels empty where a part has none)."""
+    columns = {
+        f.name: np.concatenate([getattr(p, f.name) for p in parts])
+        for f in fields(Transitions)
+        if f.name != "speed_labels"
+    }
+    if any(p.speed_labels is not None for p in parts):
+        columns["speed_labels"] = np.concatenate([_speed_labels_of(p) for p in parts])
+    return Transitions(**columns)
+
+
+def _speed_labels_of(part: Transitions) -> np.ndarray:
+    return part.speed_labels if part.speed_labels is not None else _no_speed_labels(len(part))
+
+
+def _no_speed_labels(n: int) -> np.ndarray:
+    return np.broadcast_to(pad_speed_labels(None), (n, *pad_speed_labels(None).shape)).copy()
+
+
+def with_speed_labels(data: Transitions) -> Transitions:
+    """``data``'s labelled steps, then one labelled state more per counterfactual speed label:
+    the same object-level state with the ego's speed replaced, labelled with the guide's action
+    at that speed. Steps of pixel states, or without speed labels, come back as they are (a
+    frame's speed is in its motion, not in a number to replace)."""
+    labelled = data.select(data.is_labelled.astype(bool))
+    if labelled.speed_labels is None or labelled.state.ndim != 3:
+        return labelled
+    rows, slots = np.nonzero(labelled.speed_labels[:, :, 0] >= 0)
+    if not len(rows):
+        return labelled
+    extra = labelled.select(rows)
+    speeds = labelled.speed_labels[rows, slots, 0]
+    column = list(EGO_SCALES).index("speed")
+    state = extra.state.copy()
+    state[:, 0, column] = speeds / EGO_SCALES["speed"]
+    actions = labelled.speed_labels[rows, slots, 1:].astype(np.float32)
+    extra = replace(
+        extra,
+        state=state,
+        next_state=state,
+        guide_action=actions,
+        speed_labels=_no_speed_labels(len(rows)),
     )
+    return concatenate([labelled, extra])
 
 
 def shaped_reward(transitions: Transitions, penalty: float) -> np.ndarray:
@@ -138,6 +187,7 @@ def load_transitions(
         policy_action=column("complementary_info.policy_action"),
         guide_action=optional("complementary_info.guide_action"),
         is_labelled=optional("complementary_info.is_labelled"),
+        speed_labels=optional("complementary_info.speed_labels"),
     )
 
 
@@ -149,6 +199,7 @@ STEP_COLUMNS = (
     "policy_action",
     "guide_action",
     "is_labelled",
+    "speed_labels",
 )
 
 
@@ -180,6 +231,7 @@ def assemble(
     policy_action,
     guide_action=None,
     is_labelled=None,
+    speed_labels=None,
 ) -> Transitions:
     """Transitions from per-step columns ordered by episode, then step. ``views``: the RGB
     frames (frames; stacked here with their predecessors) or the object states (objects).
@@ -209,6 +261,7 @@ def assemble(
         .reshape(-1)
         .astype(bool),
         episode_index=np.asarray(episode, np.int64),
+        speed_labels=None if speed_labels is None else np.asarray(speed_labels, np.float32),
     )
 
 

@@ -253,24 +253,25 @@ class LeftTurnExpert:
         along, points, _ = self._route_geometry(env)
         return float(along[np.argmin(np.linalg.norm(points[:, :2] - env.vehicle.position, axis=1))])
 
-    def _pedal(self, kind: str, value, s: float, v: float) -> float:
-        """The pedal a profile applies at route position ``s`` and speed ``v``."""
-        if kind == "hold":
-            return value
-        if value is None:
-            return float(np.clip(0.6 * (self.cruise_speed - v), -1.0, 1.0))
-        room = max(value - s, 0.0)
-        target = (
-            0.0
-            if room < 0.3
-            else min(self.cruise_speed, np.sqrt(2 * self.comfort_deceleration * room))
+    def _pedals(self, hold, value, stops, s: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The pedal each profile applies at its route position ``s`` and speed ``v`` (P,):
+        ``hold`` - a constant pedal, ``value``; ``stops`` - tracking a stop at ``value``; else
+        cruising."""
+        room = np.where(stops, np.maximum(value - s, 0.0), 1.0)
+        target = np.where(
+            room < 0.3,
+            0.0,
+            np.minimum(self.cruise_speed, np.sqrt(2 * self.comfort_deceleration * room)),
         )
         # above the stopping curve: add the braking needed to stop at the line
-        braking = v**2 / (2 * max(room, 0.3)) / self.BRAKE_MAX if v > target else 0.0
-        return float(np.clip(0.6 * (target - v) - braking, -1.0, 1.0))
+        braking = np.where(v > target, v**2 / (2 * np.maximum(room, 0.3)) / self.BRAKE_MAX, 0.0)
+        tracked = np.clip(0.6 * (target - v) - braking, -1.0, 1.0)
+        cruise = np.clip(0.6 * (self.cruise_speed - v), -1.0, 1.0)
+        return np.where(hold, value, np.where(stops, tracked, cruise))
 
-    def _rollouts(self, env, profiles):
-        """Ego positions (P, T, 2), headings (P, T) and first pedals (P,) for speed profiles.
+    def _rollouts(self, env, profiles, speeds: np.ndarray):
+        """Ego positions (P, T, 2), headings (P, T) and first pedals (P,) for speed profiles
+        driven from the ego's place, each from its speed in ``speeds`` (P,).
 
         A profile is ``("track", stop_s)`` (cruise, stopping at ``stop_s`` if given) or
         ``("hold", pedal)`` (a constant pedal).
@@ -279,13 +280,14 @@ class LeftTurnExpert:
         along, points, _ = self._route_geometry(env)
         n = len(profiles)
         s = np.full(n, self._ego_progress(env))
-        v = np.full(n, ego.speed)
+        v = np.asarray(speeds, float).copy()
         xs = np.empty((n, len(self.times)))
         first = np.zeros(n)
+        hold = np.array([kind == "hold" for kind, _ in profiles])
+        value = np.array([0.0 if x is None else x for _, x in profiles], float)
+        stops = ~hold & np.array([x is not None for _, x in profiles])
         for k in range(len(self.times)):
-            pedal = np.array(
-                [self._pedal(*profile, s[i], v[i]) for i, profile in enumerate(profiles)]
-            )
+            pedal = self._pedals(hold, value, stops, s, v)
             if k == 0:
                 first = pedal.copy()
             acceleration = np.where(pedal >= 0, pedal * ego.THROTTLE_MAX, pedal * ego.BRAKE_MAX)
@@ -351,13 +353,18 @@ class LeftTurnExpert:
                 futures.append((np.array([p for p, _ in pose]), np.array([h for _, h in pose])))
         return futures
 
-    def clearances(self, env, ego_xy, ego_heading) -> tuple[np.ndarray, np.ndarray]:
-        """Smallest normalised separation per ego rollout from cars and from pedestrians.
+    def clearances(
+        self, env, ego_xy, ego_heading, predictions=None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Smallest normalised separation per ego rollout from cars and from pedestrians
+        (``predictions`` - :meth:`_predictions`' of this step, made here if not given).
 
         Above 1 the footprints (inflated by the margins) stay apart over the whole horizon.
         """
         ego = env.vehicle
-        others_xy, others_heading, extents, is_pedestrian = self._predictions(env)
+        if predictions is None:
+            predictions = self._predictions(env)
+        others_xy, others_heading, extents, is_pedestrian = predictions
         if len(others_xy) == 0:
             return np.full(len(ego_xy), np.inf), np.full(len(ego_xy), np.inf)
         rel = others_xy[None] - ego_xy[:, None]  # (P, N, T, 2)
@@ -398,8 +405,8 @@ class LeftTurnExpert:
             best = stop if best is None else min(best, stop)
         return best
 
-    def __call__(self, env) -> np.ndarray:
-        env = _unwrap(env)
+    def _profiles(self, env) -> list[tuple]:
+        """The speed profiles to try from the ego's place on its route, in order of preference."""
         _, _, stops = self._route_geometry(env)
         s = self._ego_progress(env)
         leader = self._leader_stop(env, s)
@@ -412,20 +419,48 @@ class LeftTurnExpert:
         profiles = [
             ("track", line) for line in dict.fromkeys(lines) if line is None or line > s - 0.2
         ]
-        profiles += [("hold", -1.0), ("hold", 1.0), ("hold", 0.5)]
-        xy, heading, first = self._rollouts(env, profiles)
-        cars, pedestrians = self.clearances(env, xy, heading)
-        safe = np.flatnonzero((cars > 1.0) & (pedestrians > 1.0))
-        self.crossing_clear = bool(profiles[0] == ("track", None) and 0 in safe)
-        if len(safe):
-            index = int(safe[0])
-        else:  # nothing is clear of everyone: never risk a pedestrian, then best effort on cars
-            spare_pedestrians = pedestrians > 1.0
-            score = np.where(spare_pedestrians, cars, -np.inf)
-            index = (
-                int(np.argmax(score)) if spare_pedestrians.any() else int(np.argmax(pedestrians))
-            )
-        return np.array([first[index]], dtype=np.float32)
+        return profiles + [("hold", -1.0), ("hold", 1.0), ("hold", 0.5)]
+
+    def _decide(self, env, profiles, predictions, speeds) -> tuple[np.ndarray, np.ndarray]:
+        """The pedal at each ego speed in ``speeds`` (K,), and whether the *go* profile was
+        clear at it (K,): every profile rolled out from every speed at once."""
+        n, k = len(profiles), len(speeds)
+        xy, heading, first = self._rollouts(env, profiles * k, np.repeat(speeds, n))
+        cars, pedestrians = self.clearances(env, xy, heading, predictions)
+        cars, pedestrians, first = (a.reshape(k, n) for a in (cars, pedestrians, first))
+        pedals, clear = np.zeros(k, np.float32), np.zeros(k, bool)
+        for i in range(k):
+            safe = np.flatnonzero((cars[i] > 1.0) & (pedestrians[i] > 1.0))
+            clear[i] = profiles[0] == ("track", None) and 0 in safe
+            if len(safe):
+                index = int(safe[0])
+            else:  # nothing is clear of everyone: never risk a pedestrian, then best effort
+                spare_pedestrians = pedestrians[i] > 1.0
+                score = np.where(spare_pedestrians, cars[i], -np.inf)
+                index = int(
+                    np.argmax(score) if spare_pedestrians.any() else np.argmax(pedestrians[i])
+                )
+            pedals[i] = first[i, index]
+        return pedals, clear
+
+    def __call__(self, env) -> np.ndarray:
+        env = _unwrap(env)
+        predictions = self._predictions(env)
+        pedals, clear = self._decide(env, self._profiles(env), predictions, [env.vehicle.speed])
+        self.crossing_clear = bool(clear[0])
+        return pedals[:1]
+
+    def pedals_at_speeds(self, env, speeds) -> np.ndarray:
+        """(K,) the pedal the expert would apply in this very scene had the ego been driving at
+        each of ``speeds`` [m/s]: counterfactual labels, which a script can give and a person
+        cannot. The others' predictions do not depend on the ego and are made once, the
+        rollouts from every speed at once. Leaves the environment and ``crossing_clear`` as
+        they were."""
+        env = _unwrap(env)
+        if not len(speeds):
+            return np.zeros(0, np.float32)
+        profiles, predictions = self._profiles(env), self._predictions(env)
+        return self._decide(env, profiles, predictions, np.asarray(speeds, float))[0]
 
 
 def _route_of(vehicle) -> list:

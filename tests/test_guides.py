@@ -368,4 +368,4 @@ def test_a_danger_only_surrogate_leaves_a_disagreeing_agent_be_until_danger():
     takeovers = [r != "" for r in rushing]
     assert not all(takeovers[takeovers.index(True) :])  # hands back once calm, though disagreeing
     guide = SurrogateHuman("left_turn", SurrogateConfig(danger_only=True))
-    assert guide.settings == {"danger_only": True}
+    assert guide.settings == {"danger_only": True, "speed_offsets": [-3.0, -1.5, 1.5, 3.0]}
