@@ -114,7 +114,8 @@ LEFT_TURN_RECIPE = (
     "--unguided_episodes=0",
 )
 """The demo's guided fine-tuning on the left turn: the surrogate takes over only in danger and
-labels every step, so the agent drives into its own mistakes, labelled; every 50 episodes the
+labels every step (also at other ego speeds, its left-turn default ``speed_offsets``), so the
+agent drives into its own mistakes, labelled; every 50 episodes the
 actor is cloned again on the demonstrations and every label (DAgger's fit), from its current
 weights for 4000 steps, and after the last guided episode afresh for 12000 (the actor the run
 delivers); one TD3 update per ten steps and no unguided tail, whose updates changed nothing

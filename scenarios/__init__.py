@@ -12,6 +12,9 @@ from scenarios.state import FrameStacker, policy_state, to_grayscale
 
 # SDL (highway-env's renderer) complains on every start when the variable is unset.
 os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.gettempdir())
+# SDL otherwise turns SIGTERM into a quit event that nobody reads: `kill` would leave an
+# evaluation running (a person's window still closes through its own quit event).
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 
 ENV_IDS = {"overtake": "pta/Overtake-v0", "left_turn": "pta/LeftTurn-v0"}
 """Scenario short names (command line, datasets) -> gymnasium ids."""

@@ -1,5 +1,9 @@
 """The two scenarios on the real highway-env simulator."""
 
+import signal
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -398,3 +402,22 @@ def test_left_turn_success_only_at_the_west_exit():
     assert base.vehicle.lane_index[:2] == EGO_ROUTE[2][:2]
     assert info["distance"] == pytest.approx(base.route_length(), abs=2.0)
     assert info["reward_terms"]["success"] == RewardConfig().success
+
+
+def test_sigterm_stops_a_process_that_draws_the_camera():
+    """SDL (the camera's renderer) would turn SIGTERM into a quit event nobody reads."""
+    script = (
+        "import sys, time, gymnasium as gym, numpy as np, scenarios\n"
+        "env = gym.make(scenarios.ENV_IDS['left_turn'])\n"
+        "env.reset(seed=0)\n"
+        "env.step(np.zeros(1, np.float32))\n"
+        "print('drawn', flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert process.stdout.readline().strip() == "drawn"
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=20) == -signal.SIGTERM
+    finally:
+        process.kill()
