@@ -29,11 +29,10 @@ show (``LeftTurnExpert``'s ``visible`` prediction) and keeping wider margins (4 
 2.5 m to pedestrians), so that its go/wait decisions follow from the frames, with room for a
 learner's errors."""
 SURROGATE_STYLE = {"overtake": "standard", "left_turn": "cautious"}
+"""The surrogate's style by default (``auto``)."""
 SURROGATE_SPEED_OFFSETS = {"left_turn": (-3.0, -1.5, 1.5, 3.0)}
 """The counterfactual speed labels each scenario's surrogate gives by default [m/s offsets]:
-the left turn's pedal (docs/experiments.md, session 23); none on overtaking, whose expert
-steers."""
-"""The surrogate's style by default (``auto``)."""
+the left turn's pedal; none on overtaking, whose expert steers."""
 
 
 @dataclass

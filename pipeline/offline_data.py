@@ -97,7 +97,8 @@ def _speed_labels_of(part: Transitions) -> np.ndarray:
 
 
 def _no_speed_labels(n: int) -> np.ndarray:
-    return np.broadcast_to(pad_speed_labels(None), (n, *pad_speed_labels(None).shape)).copy()
+    empty = pad_speed_labels(None)
+    return np.broadcast_to(empty, (n, *empty.shape)).copy()
 
 
 def with_speed_labels(data: Transitions) -> Transitions:
