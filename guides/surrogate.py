@@ -193,27 +193,31 @@ class SurrogateHuman:
         return np.clip(action + noise, -1.0, 1.0).astype(np.float32)
 
     def __call__(self, env, agent_action: np.ndarray | None) -> GuideDecision:
-        decision = self._decide(env, agent_action)
-        if self.speed_offsets and (decision.takeover or decision.label is not None):
-            decision = replace(decision, speed_labels=self.speed_labels(env))
+        if not self.speed_offsets:
+            return self._decide(self.expert(env), env, agent_action)
+        speeds = self._label_speeds(env)
+        expert_action, pedals = self.expert.act_at_speeds(env, speeds)
+        decision = self._decide(expert_action, env, agent_action)
+        if decision.takeover or decision.label is not None:
+            rows = np.stack([speeds, pedals], axis=1).astype(np.float32).reshape(-1, 2)
+            decision = replace(decision, speed_labels=rows)
         return decision
 
-    def speed_labels(self, env) -> np.ndarray:
-        """(K, 2) rows of (speed, pedal): its expert's pedal in this scene at the ego's speed
-        plus each of ``speed_offsets``, clipped to [0, the ego's top speed]; speeds within 0.5
-        m/s of the ego's own or of another row's are given once or not at all."""
+    def _label_speeds(self, env) -> np.ndarray:
+        """The speeds of a step's counterfactual labels: the ego's speed plus each of
+        ``speed_offsets``, clipped to [0, the ego's top speed]; speeds within 0.5 m/s of the
+        ego's own or of another one are given once or not at all."""
         vehicle = env.unwrapped.vehicle
         speeds = np.clip(vehicle.speed + np.asarray(self.speed_offsets), 0.0, vehicle.MAX_SPEED)
         kept: list[float] = []
         for v in np.unique(speeds):
             if abs(v - vehicle.speed) >= 0.5 and (not kept or v - kept[-1] >= 0.5):
                 kept.append(float(v))
-        speeds = np.array(kept)
-        pedals = self.expert.pedals_at_speeds(env, speeds)
-        return np.stack([speeds, pedals], axis=1).astype(np.float32).reshape(-1, 2)
+        return np.array(kept)
 
-    def _decide(self, env, agent_action: np.ndarray | None) -> GuideDecision:
-        expert_action = self.expert(env)
+    def _decide(
+        self, expert_action: np.ndarray, env, agent_action: np.ndarray | None
+    ) -> GuideDecision:
         if agent_action is None:
             return self._demonstrate(expert_action)
         c = self.config

@@ -444,23 +444,19 @@ class LeftTurnExpert:
         return pedals, clear
 
     def __call__(self, env) -> np.ndarray:
-        env = _unwrap(env)
-        predictions = self._predictions(env)
-        pedals, clear = self._decide(env, self._profiles(env), predictions, [env.vehicle.speed])
-        self.crossing_clear = bool(clear[0])
-        return pedals[:1]
+        return self.act_at_speeds(env, ())[0]
 
-    def pedals_at_speeds(self, env, speeds) -> np.ndarray:
-        """(K,) the pedal the expert would apply in this very scene had the ego been driving at
-        each of ``speeds`` [m/s]: counterfactual labels, which a script can give and a person
-        cannot. The others' predictions do not depend on the ego and are made once, the
-        rollouts from every speed at once. Leaves the environment and ``crossing_clear`` as
-        they were."""
+    def act_at_speeds(self, env, speeds) -> tuple[np.ndarray, np.ndarray]:
+        """The expert's action (1,) and (K,) the pedal it would apply in this very scene had
+        the ego been driving at each of ``speeds`` [m/s] instead: counterfactual labels, which a
+        script can give and a person cannot. One plan serves all: the others' predictions do
+        not depend on the ego and are made once, the rollouts from every speed at once. Sets
+        ``crossing_clear`` for the ego's own speed, as a call does."""
         env = _unwrap(env)
-        if not len(speeds):
-            return np.zeros(0, np.float32)
-        profiles, predictions = self._profiles(env), self._predictions(env)
-        return self._decide(env, profiles, predictions, np.asarray(speeds, float))[0]
+        everyone = np.concatenate([[env.vehicle.speed], np.asarray(speeds, float)])
+        pedals, clear = self._decide(env, self._profiles(env), self._predictions(env), everyone)
+        self.crossing_clear = bool(clear[0])
+        return pedals[:1], pedals[1:]
 
 
 def _route_of(vehicle) -> list:
