@@ -31,7 +31,7 @@ from pipeline.finetune import add_to_buffer
 from pipeline.offline_data import load_transitions
 from pipeline.protocol import policy_options
 from pipeline.replay import ReplayBuffer
-from policies.config import PolicyConfig
+from policies.config import OBJECT_KINDS, PolicyConfig
 from policies.cpu import keep_freed_memory
 from policies.networks import Actor, make_actor, make_critic
 from policies.td3 import TD3Config, TD3Learner
@@ -142,8 +142,8 @@ def dataset_batch(data, config: PolicyConfig, size: int, seed: int = 0) -> dict:
 
 
 def default_configs() -> dict[str, PolicyConfig]:
-    """Both pixel actors on each scenario's frame (the left turn's is 160x90), and the
-    object-level actor."""
+    """Both pixel actors on each scenario's frame (the left turn's is 160x90), and both
+    object-level ones."""
     configs = {
         f"{kind} ({scenario})": PolicyConfig(
             kind=kind, scenario=scenario, **policy_options(kind, scenario)
@@ -151,9 +151,10 @@ def default_configs() -> dict[str, PolicyConfig]:
         for scenario in ("overtake", "left_turn")
         for kind in ("pta", "cnn")
     }
-    configs["objects"] = PolicyConfig(
-        kind="objects", scenario="left_turn", **policy_options("objects", "left_turn")
-    )
+    for kind in OBJECT_KINDS:
+        configs[kind] = PolicyConfig(
+            kind=kind, scenario="left_turn", **policy_options(kind, "left_turn")
+        )
     return configs
 
 

@@ -32,7 +32,7 @@ import draccus
 
 from evaluation.report import ReportConfig, report, table_markdown
 from pipeline.cli import one_line_errors
-from pipeline.finetune import METHODS
+from pipeline.finetune import METHODS, OBJECT_KIND
 from pipeline.protocol import TEST_BLIND_SPOT
 from pipeline.writer import journal_dir
 from scenarios.config import BLIND_SPOT_MODES
@@ -40,6 +40,25 @@ from scenarios.config import BLIND_SPOT_MODES
 PRETRAINED_BY = {"pta-rlhg": "tebc", "pta-rl": "tebc", "pa-rlhg": "bc"}
 """Which behaviour-cloned actor a pretrained method starts from."""
 BC_POLICIES = {"bc": "cnn", "tebc": "pta"}
+
+
+LEFT_TURN_RECIPE = (
+    "--surrogate.label_every_step=true",
+    "--surrogate.danger_only=true",
+    "--refit.every=50",
+    "--refit.steps=4000",
+    "--refit.final_steps=12000",
+    "--refit.final_scratch=true",
+    "--unguided_episodes=0",
+)
+"""The demo's guided fine-tuning on the left turn: the surrogate takes over only in danger and
+labels every step (also at other ego speeds, its left-turn default ``speed_offsets``), so the
+agent drives into its own mistakes, labelled; every 50 episodes the
+actor is cloned again on the demonstrations and every label (DAgger's fit), from its current
+weights for 4000 steps, and after the last guided episode afresh for 12000 (the actor the run
+delivers); no unguided tail, and (``Profile.finetune_options``, every method on the left turn)
+one TD3 update per ten steps: neither changed anything measurable here (docs/experiments.md,
+sessions 18-22)."""
 
 
 @dataclass(frozen=True)
@@ -66,17 +85,24 @@ class Profile:
     methods: tuple[str, ...] = tuple(METHODS)
     baselines: tuple[str, ...] = ("bc", "tebc")
     """Behaviour-cloning policies tested beside the RL methods."""
-    rear_vacancy: float = 0.0
+    rear_vacancy: float = 0.3
     """Overtaking's ``--rear_vacancy`` for recording and fine-tuning (0 - the fixed traffic)."""
-    finetune_density_low: float | None = None
+    finetune_density_low: float | None = 0.5
     """Fine-tuning's ``--density_low`` (None - every episode at density 1). The demonstrations
     stay at density 1, the reference of the test's 60-80%."""
-    object_scenarios: tuple[str, ...] = ()
-    """Scenarios whose policies read the object-level state: TEBC and every RL method on the
-    object-level actor (``--policy=objects``, ``--observation=objects``) instead of the frames."""
-    guided_options: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    object_scenarios: tuple[str, ...] = ("overtake", "left_turn")
+    """Scenarios whose policies read the object-level state: every actor on the road users the
+    frames show (TEBC and the pta methods the Transformer over them, ``--policy=objects``; BC and
+    the cnn methods their pooled baseline, ``--policy=pooled``) instead of the frames."""
+    guided_options: dict[str, tuple[str, ...]] = field(
+        default_factory=lambda: {"left_turn": LEFT_TURN_RECIPE}
+    )
     """Per scenario, ``pipeline.finetune`` options added to its guided runs (the surrogate's
     rule, refits, updates per step: what a scenario's recipe needs beyond the defaults)."""
+    finetune_options: dict[str, tuple[str, ...]] = field(
+        default_factory=lambda: {"left_turn": ("--updates_per_step=0.1",)}
+    )
+    """Per scenario, ``pipeline.finetune`` options of every method's runs."""
     bc_threads: int = 1
     """Torch threads (and Ray CPUs) of each behaviour-cloning trial."""
     finetune_threads: dict[str, int] = field(default_factory=dict)
@@ -103,40 +129,22 @@ class Profile:
         return options
 
 
-LEFT_TURN_RECIPE = (
-    "--surrogate.label_every_step=true",
-    "--surrogate.danger_only=true",
-    "--refit.every=50",
-    "--refit.steps=4000",
-    "--refit.final_steps=12000",
-    "--refit.final_scratch=true",
-    "--updates_per_step=0.1",
-    "--unguided_episodes=0",
-)
-"""The demo's guided fine-tuning on the left turn: the surrogate takes over only in danger and
-labels every step (also at other ego speeds, its left-turn default ``speed_offsets``), so the
-agent drives into its own mistakes, labelled; every 50 episodes the
-actor is cloned again on the demonstrations and every label (DAgger's fit), from its current
-weights for 4000 steps, and after the last guided episode afresh for 12000 (the actor the run
-delivers); one TD3 update per ten steps and no unguided tail, whose updates changed nothing
-measurable here (docs/experiments.md, sessions 18-22)."""
-
 PROFILES = {
-    "paper": Profile(demos=20, bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
+    "paper": Profile(demos=100, bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=3),
-    "quick": Profile(demos=20, bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
-                     test_seeds=1, extra_blind_spots=("none", "empty")),
+    "quick": Profile(demos=100, bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
+                     test_seeds=3),
     "demo": Profile(demos=100, bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
-                    baselines=("tebc",), rear_vacancy=0.3, finetune_density_low=0.5,
-                    object_scenarios=("overtake", "left_turn"), probe_episodes=120,
-                    probed=("overtake",), guided_options={"left_turn": LEFT_TURN_RECIPE},
+                    baselines=("tebc",), probe_episodes=120, probed=("overtake",),
                     bc_threads=2, finetune_threads={"left_turn": 2}),
 }  # fmt: skip
-"""``paper``: the paper's budget. ``quick``: this 2-core machine in <= 2 hours. ``demo``: the
-end-to-end pipeline on Overtake (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn)
-with the object-level actor, 100 demonstrations and varied training traffic (docs/experiments.md,
-"overtaking on object tokens", "the left turn on object tokens", "varied training traffic")."""
+"""One set of defaults (``Profile``'s: the object-level actors, varied training traffic, the
+left turn's recipe), three budgets. ``paper``: the paper's 500 episodes per run. ``quick``: every
+method and seed on this 2-core machine. ``demo``: the end-to-end pipeline on Overtake (``make
+demo``; ``make demo SCENARIO=left_turn`` on the left turn), PTA-RLHG and TEBC only
+(docs/experiments.md, "overtaking on object tokens", "the left turn on object tokens", "varied
+training traffic")."""
 
 
 @dataclass
@@ -231,12 +239,6 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     unknown = set(profile.baselines) - set(BC_POLICIES)
     if unknown:
         raise ValueError(f"unknown baselines {sorted(unknown)}; choose from {list(BC_POLICIES)}")
-    on_objects = sorted(set(profile.scenarios) & set(profile.object_scenarios))
-    if on_objects and "bc" in profile.baselines:
-        raise ValueError(
-            f"bc (the CNN actor) has no object-level version, and {on_objects} run on objects: "
-            "leave bc out of --baselines or those scenarios out of --scenarios"
-        )
     root = Path(config.root or f"outputs/study-{config.profile}").resolve()
     datasets = Path(config.datasets or f"datasets/study-{config.profile}").resolve()
     return profile, root, datasets
@@ -302,7 +304,7 @@ def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Tria
     command = PYTHON + [
         "pipeline.pretrain",
         f"--dataset={demos}",
-        f"--policy={'objects' if on_objects else BC_POLICIES[name]}",
+        f"--policy={OBJECT_KIND[BC_POLICIES[name]] if on_objects else BC_POLICIES[name]}",
         f"--out={folder}",
         f"--steps={profile.bc_steps}",
         "--eval_episodes=0",
@@ -331,6 +333,7 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
         f"--threads={threads}",
         f"--device={device}",
         *profile.traffic_options(scenario, "finetune"),
+        *profile.finetune_options.get(scenario, ()),
     ]
     if METHODS[method].guidance:
         command += profile.guided_options.get(scenario, ())

@@ -70,6 +70,8 @@ FINETUNE_ACTOR_LR = 2e-5
 """Actor learning rate fine-tuning a pretrained actor. Table I gives 2e-6; with Adam that moves
 the actor about as far in 300 episodes as 50 behaviour-cloning steps: too little for it to
 absorb the guide's corrections (docs/experiments.md)."""
+OBJECT_KIND = {"pta": "objects", "cnn": "pooled"}
+"""The object-level actor of each method's pixel actor: the Transformer's, or its baseline."""
 SCRATCH_ACTOR_LR = 2e-4
 """Actor learning rate of the from-scratch methods (Table I)."""
 
@@ -77,7 +79,7 @@ SCRATCH_ACTOR_LR = 2e-4
 @dataclass(frozen=True)
 class Method:
     policy: str
-    """Actor - pta (Transformer) or cnn."""
+    """Actor - pta (Transformer) or cnn (none); on objects ``OBJECT_KIND`` of it."""
     pretrained: bool
     """Start from a behaviour-cloned actor (``--init``) with the fine-tuning actor lr
     (:data:`FINETUNE_ACTOR_LR`)."""
@@ -115,8 +117,8 @@ class FinetuneConfig:
     method: str = "pta-rlhg"
     """One of METHODS - pta-rlhg, pta-rl, pa-rlhg, hug-rl, rlfd, td3."""
     observation: str = "frames"
-    """The policy state - frames (the method's pixel actor) or objects (the object-level actor
-    on the road users the frames show, in every method)."""
+    """The policy state - frames (the method's pixel actor) or objects (the road users the frames
+    show: the Transformer over them for pta methods, their pooled baseline for cnn ones)."""
     init: str | None = None
     """Behaviour-cloned actor (run folder, checkpoint folder or Hub id); pretrained methods only."""
     dataset: str | None = None
@@ -195,8 +197,9 @@ class FinetuneConfig:
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     """The surrogate human's intervention rule."""
     refit: RefitConfig = field(default_factory=RefitConfig)
-    """Guided methods - every ``refit.every`` guided episodes, clone the actor again on the
-    demonstrations and every step the guide labelled so far (``pipeline.refit``; 0 - never)."""
+    """Guided methods - every ``refit.every`` guided episodes, clone the actor again on every step
+    the guide labelled so far and, for a pretrained actor, its demonstrations
+    (``pipeline.refit``; 0 - never)."""
 
 
 def unguided_tail(config: FinetuneConfig) -> int:
@@ -218,7 +221,7 @@ def episode_seed(seed: int, episode: int) -> int:
 
 def build_learner(config: FinetuneConfig, method: Method, device: torch.device) -> TD3Learner:
     td3 = config.td3
-    kind = method.policy if config.observation == "frames" else "objects"
+    kind = method.policy if config.observation == "frames" else OBJECT_KIND[method.policy]
     if method.pretrained:
         if config.init is None:
             raise ValueError(f"method {config.method} fine-tunes a pretrained actor: give --init")
@@ -291,10 +294,12 @@ def finetune(config: FinetuneConfig) -> dict:
     penalty = config.penalty if method.guidance else None
     replays_demos = method.demonstrations or config.human_replay
     labels = LabelStore() if config.refit.every else None
+    # A refit clones what the actor was cloned on before: a from-scratch method only its labels.
+    refits_on_demos = labels is not None and method.pretrained
     demos = None
-    if replays_demos or labels is not None:
+    if replays_demos or refits_on_demos:
         demos = preloaded_demonstrations(config, method)
-    if labels is not None:
+    if refits_on_demos:
         labels.add(demos)
     start = Progress()
     if config.resume:

@@ -34,7 +34,7 @@ from policies.cpu import keep_freed_memory
 from policies.device import resolve_device
 from policies.networks import make_actor
 
-BC_LR = {"pta": 2e-4, "cnn": 2e-4, "objects": 1e-3}
+BC_LR = {"pta": 2e-4, "cnn": 2e-4, "objects": 1e-3, "pooled": 1e-3}
 """Behaviour cloning's default learning rate per actor kind: Table I's BC rate for the paper's
 actors; the object-level actor underfits at it (docs/experiments.md, "the left turn on object
 tokens")."""
@@ -48,8 +48,9 @@ class PretrainConfig:
     dataset: str = "datasets/overtake-demos"
     """LeRobot dataset recorded by ``make record`` (its scenario is read from its task)."""
     policy: str = "pta"
-    """pta (TEBC - the Transformer-enabled actor), cnn (the BC baseline) or objects (the
-    Transformer over the road users the frames show; needs a dataset with observation.objects)."""
+    """pta (TEBC - the Transformer-enabled actor), cnn (the BC baseline), objects (the
+    Transformer over the road users the frames show; needs a dataset with observation.objects)
+    or pooled (the BC baseline on those road users: no Transformer)."""
     out: str = "outputs/overtake/pta-bc"
     """Run folder - checkpoint, loss curves, evaluation."""
     steps: int = 4000
@@ -58,7 +59,7 @@ class PretrainConfig:
     """Samples per step."""
     lr: float | None = None
     """Adam learning rate (default - BC_LR, Table I's 2e-4 for the pixel actors, 1e-3 for the
-    object-level one)."""
+    object-level ones)."""
     validation_fraction: float = 0.1
     """Fraction of the dataset's episodes held out for the validation loss."""
     log_every: int = 100

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policies.config import OBJECT_ACTOR
+from policies.config import OBJECT_ACTOR, OBJECT_KINDS
 from scenarios.config import BLIND_SPOT_MODES
 from scenarios.left_turn import LeftTurnEnv
 from scenarios.overtake import OvertakeEnv
@@ -52,8 +52,8 @@ def frame_options(scenario: str) -> dict:
 
 def policy_options(kind: str, scenario: str) -> dict:
     """The ``PolicyConfig`` fields for a new actor of ``kind`` on ``scenario``: the frame's
-    (:func:`frame_options`), and the object-level actor's own sizes for ``objects``."""
-    return {**frame_options(scenario), **(OBJECT_ACTOR if kind == "objects" else {})}
+    (:func:`frame_options`), and the object-level actors' own sizes (``objects``, ``pooled``)."""
+    return {**frame_options(scenario), **(OBJECT_ACTOR if kind in OBJECT_KINDS else {})}
 
 
 def evaluation_seeds(seed: int, episodes: int) -> list[int]:

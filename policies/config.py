@@ -13,15 +13,18 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
-KINDS = ("pta", "cnn", "objects")
+KINDS = ("pta", "cnn", "objects", "pooled")
 """pta: conv encoder -> Transformer -> MLP decoder (the paper's actor); cnn: no Transformer;
-objects: the Transformer over one token per road user the frames show (an object-level state)."""
+objects: the Transformer over one token per road user the frames show (an object-level state);
+pooled: the same road-user tokens max-pooled without a Transformer (objects' cnn)."""
+OBJECT_KINDS = ("objects", "pooled")
+"""The kinds whose state is the object-level state, not frames."""
 
 OBJECT_COLUMNS = 5
 """Columns of each row of the object-level state (the ego's row, then one per road user)."""
 
 OBJECT_ACTOR = {"d_model": 64, "layers": 2, "ff_dim": 128, "hidden": (128,)}
-"""The ``objects`` kind's defaults where they differ from the pixel actors': with at most 17
+"""The object-level kinds' defaults where they differ from the pixel actors': with at most 17
 tokens, a wider and deeper Transformer costs less than the pixel actor's 28 tokens."""
 
 
@@ -34,7 +37,8 @@ def conv_output_size(size: int, kernel: int, stride: int) -> int:
 class PolicyConfig:
     kind: str = "pta"
     """pta (Transformer-enabled actor), cnn (the same encoder and decoder, no Transformer) or
-    objects (a Transformer over road-user tokens: the object-level state)."""
+    objects (a Transformer over road-user tokens: the object-level state) or pooled (those tokens
+    max-pooled, no Transformer)."""
     scenario: str = "overtake"
     """Scenario the policy drives - overtake (action = steering) or left_turn (action = pedal).
     A label checked against the simulator by the pipeline, not here: policies know no simulator."""
@@ -100,7 +104,7 @@ class PolicyConfig:
     @property
     def observation(self) -> str:
         """What the policy state is made of: frames (pixels) or objects (road-user rows)."""
-        return "objects" if self.kind == "objects" else "frames"
+        return "objects" if self.kind in OBJECT_KINDS else "frames"
 
     @property
     def state_shape(self) -> tuple[int, ...]:

@@ -248,13 +248,18 @@ class ObjectActor(nn.Module):
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
-        self.encoder = RoadUserEncoder(config.d_model, config.heads, config.ff_dim, config.layers)
+        layers = self.transformer_layers(config)
+        self.encoder = RoadUserEncoder(config.d_model, config.heads, config.ff_dim, layers)
         self.decoder = mlp([config.d_model + OBJECT_COLUMNS, *config.hidden, config.action_dim])
         last = self.decoder[-1]
         nn.init.uniform_(last.weight, -3e-3, 3e-3)
         nn.init.zeros_(last.bias)
 
     prepare = staticmethod(prepare_objects)
+
+    @staticmethod
+    def transformer_layers(config: PolicyConfig) -> int:
+        return config.layers
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         """``(B, 1 + N, 5)`` object-level state -> ``(B, action_dim)`` actions in [-1, 1]."""
@@ -265,7 +270,22 @@ class ObjectActor(nn.Module):
         return torch.tanh(self.decoder(features))
 
 
-ACTORS: dict[str, type[nn.Module]] = {"pta": PTAActor, "cnn": CNNActor, "objects": ObjectActor}
+class PooledObjectActor(ObjectActor):
+    """The object-level baseline, as the CNN actor is the pixel one: :class:`ObjectActor`
+    without its Transformer blocks, so each road user's token (its row beside the ego's) is
+    embedded alone and the max-pool is all that combines them."""
+
+    @staticmethod
+    def transformer_layers(config: PolicyConfig) -> int:
+        return 0
+
+
+ACTORS: dict[str, type[nn.Module]] = {
+    "pta": PTAActor,
+    "cnn": CNNActor,
+    "objects": ObjectActor,
+    "pooled": PooledObjectActor,
+}
 
 
 def make_actor(config: PolicyConfig) -> nn.Module:
