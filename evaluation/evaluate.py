@@ -21,7 +21,6 @@ from pathlib import Path
 import draccus
 import numpy as np
 
-from evaluation.visualize import SceneRecorder
 from pipeline.cli import one_line_errors
 from pipeline.policy_eval import evaluate_policy, metrics
 from pipeline.protocol import (
@@ -83,7 +82,11 @@ def evaluate(config: EvaluateConfig) -> dict:
         checkpoint_folder(config.checkpoint), scenario=config.scenario, device=device
     )
     scenario = actor.config.scenario
-    recorder = SceneRecorder(Path(config.out) / "videos", config.videos) if config.videos else None
+    recorder = None
+    if config.videos:
+        from evaluation.visualize import SceneRecorder  # its video stack takes seconds to import
+
+        recorder = SceneRecorder(Path(config.out) / "videos", config.videos)
     rows, per_seed = [], []
     for seed in range(config.seeds):
         if recorder is not None:

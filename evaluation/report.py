@@ -35,6 +35,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from pipeline.cli import one_line_errors
 
+BASELINE_KINDS = ("cnn", "pooled")
+"""Actor kinds without a Transformer: a behaviour-cloning run of one is BC, of the others TEBC."""
 METHOD_ORDER = ("td3", "rlfd", "hug-rl", "bc", "tebc", "pa-rlhg", "pta-rl", "pta-rlhg")
 """Table II's row order."""
 METHOD_NAMES = {
@@ -132,9 +134,8 @@ def discover(root: Path) -> list[Run]:
         policy = json.loads(config_path.read_text())
         summary = folder / "eval.json"
         seed = json.loads(summary.read_text()).get("seed", 0) if summary.exists() else 0
-        runs[folder.resolve()] = Run(
-            folder, policy["scenario"], "bc" if policy["kind"] == "cnn" else "tebc", int(seed)
-        )
+        method = "bc" if policy["kind"] in BASELINE_KINDS else "tebc"
+        runs[folder.resolve()] = Run(folder, policy["scenario"], method, int(seed))
     for path in sorted(root.rglob("metrics.json")):
         result = json.loads(path.read_text())
         if "protocol" not in result or "checkpoint" not in result:

@@ -45,20 +45,19 @@ BC_POLICIES = {"bc": "cnn", "tebc": "pta"}
 LEFT_TURN_RECIPE = (
     "--surrogate.label_every_step=true",
     "--surrogate.danger_only=true",
-    "--refit.every=50",
     "--refit.steps=4000",
     "--refit.final_steps=12000",
     "--refit.final_scratch=true",
     "--unguided_episodes=0",
 )
-"""The demo's guided fine-tuning on the left turn: the surrogate takes over only in danger and
-labels every step (also at other ego speeds, its left-turn default ``speed_offsets``), so the
-agent drives into its own mistakes, labelled; every 50 episodes the
-actor is cloned again on the demonstrations and every label (DAgger's fit), from its current
-weights for 4000 steps, and after the last guided episode afresh for 12000 (the actor the run
-delivers); no unguided tail, and (``Profile.finetune_options``, every method on the left turn)
-one TD3 update per ten steps: neither changed anything measurable here (docs/experiments.md,
-sessions 18-22)."""
+"""The guided fine-tuning on the left turn: the surrogate takes over only in danger and labels
+every step (also at other ego speeds, its left-turn default ``speed_offsets``), so the agent
+drives into its own mistakes, labelled; three times a run (``Profile.refits_per_run``: every 50
+episodes of the demo's 150) the actor is cloned again on every label and, if it was pretrained,
+the demonstrations (DAgger's fit), from its current weights for 4000 steps, the last time,
+after the last guided episode, afresh for 12000 (the actor the run delivers); no unguided
+tail, and (``Profile.finetune_options``, every method on the left turn) one TD3 update per ten
+steps: neither changed anything measurable here (docs/experiments.md, sessions 18-22)."""
 
 
 @dataclass(frozen=True)
@@ -99,6 +98,9 @@ class Profile:
     )
     """Per scenario, ``pipeline.finetune`` options added to its guided runs (the surrogate's
     rule, refits, updates per step: what a scenario's recipe needs beyond the defaults)."""
+    refits_per_run: dict[str, int] = field(default_factory=lambda: {"left_turn": 3})
+    """Per scenario, the refits of each guided run, evenly spaced (``--refit.every`` = episodes
+    / refits): as many rounds of DAgger in a short run as in a long one."""
     finetune_options: dict[str, tuple[str, ...]] = field(
         default_factory=lambda: {"left_turn": ("--updates_per_step=0.1",)}
     )
@@ -186,6 +188,8 @@ class StudyConfig:
     """Seconds between the lines that show each running trial's progress."""
     report: bool = True
     """Write the report when every trial has finished."""
+    report_dir: str | None = None
+    """Folder of the report (default - reports/study-<profile>)."""
 
 
 @dataclass
@@ -337,6 +341,9 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
     ]
     if METHODS[method].guidance:
         command += profile.guided_options.get(scenario, ())
+        if scenario in profile.refits_per_run:
+            every = max(1, profile.episodes // profile.refits_per_run[scenario])
+            command.append(f"--refit.every={every}")
     needs = [f"{scenario}/record"]
     if method in PRETRAINED_BY:
         command.append(f"--init={root / scenario / PRETRAINED_BY[method]}")
@@ -496,7 +503,7 @@ def study(config: StudyConfig) -> dict:
         path = report(
             ReportConfig(
                 runs=str(root),
-                out=str(Path("reports") / f"study-{config.profile}"),
+                out=config.report_dir or str(Path("reports") / f"study-{config.profile}"),
                 title=f"PTA-RLHG study, profile {config.profile}",
                 profile=config.profile,
             )

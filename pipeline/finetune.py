@@ -542,6 +542,7 @@ class OnlineLoop:
         settings = config.refit.for_refit(final)
         result = refit(self.learner, self.labels.transitions(), settings, seed)
         self.timing["refit_s"] += time.perf_counter() - t0
+        self.timing["refit_samples"] = result["refit_samples"]
         for key, value in result.items():
             self.session.board.add_scalar(f"refit/{key}", value, progress.episodes)
         kill_point("refitted")
@@ -793,6 +794,7 @@ def _summarize(out: Path, config: FinetuneConfig, timing: dict, guide, refits: i
         "refits": refits,
         "refit_every": config.refit.every,
         "refit_seconds": timing["refit_s"],
+        "refit_samples": timing.get("refit_samples", 0),
         "checkpoint": str(out / CHECKPOINT),
     }
 

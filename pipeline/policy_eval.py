@@ -108,7 +108,7 @@ def drive_unguided(
         agent = make_agent(envs[key])
         if observer is not None:
             agent = _Observed(agent, envs[key], observer)
-        frames, summary = run_episode(envs[key], None, k, seed, agent=agent)
+        steps, summary = run_episode(envs[key], None, k, seed, agent=agent)
         rows.append(
             {
                 "seed": seed,
@@ -120,11 +120,11 @@ def drive_unguided(
                 "distance": summary.distance,
                 "return": summary.reward,
                 "steps": summary.steps,
-                "smoothness": float(np.mean([abs(f.state[field]) for f in frames])),
+                "smoothness": float(np.mean([abs(f.state[field]) for f in steps])),
             }
         )
         if observer is not None:
-            observer.episode(rows[-1], frames, envs[key])
+            observer.episode(rows[-1], steps, envs[key])
         bar.set_postfix(success=f"{np.mean([r['success'] for r in rows]):.0%}")
     for env in envs.values():
         env.close()

@@ -3,6 +3,7 @@
 import csv
 import json
 
+import numpy as np
 import pytest
 
 from evaluation.evaluate import EvaluateConfig, default_out, evaluate
@@ -136,3 +137,22 @@ def test_results_go_under_the_run_folders_name_by_default():
     assert default_out("outputs/study-demo/left_turn/tebc") == "outputs/eval/tebc"
     assert default_out("outputs/left_turn/tebc/pretrained_model/") == "outputs/eval/tebc"
     assert default_out("someone/left-turn-tebc") == "outputs/eval/left-turn-tebc"
+
+
+def test_a_driver_that_reads_no_image_gets_no_camera_frame_in_any_episode():
+    from pipeline.policy_eval import drive_unguided
+
+    drawn = []
+
+    def make_agent(env):
+        def full_throttle(observation):
+            drawn.append(bool(observation["image"].any()))
+            return np.array([1.0], np.float32)
+
+        return full_throttle
+
+    seeds, densities = [1_000_000, 1_000_001, 1_000_002], [0.6, 0.7, 0.8]
+    rows = drive_unguided(make_agent, "left_turn", seeds, densities, progress=False, frames=False)
+    assert len(rows) == 3 and drawn and not any(drawn), "every episode's frames stay undrawn"
+    drive_unguided(make_agent, "left_turn", seeds[:1], densities[:1], progress=False)
+    assert drawn[-1], "a driver on frames gets them"

@@ -281,6 +281,30 @@ def test_refits_come_every_k_guided_episodes_and_survive_a_kill_before_their_che
         finetune(FinetuneConfig(method="td3", out=str(tmp_path / "x"), refit=RefitConfig(every=5)))
 
 
+@pytest.mark.parametrize("method", ["pta-rlhg", "hug-rl"])
+def test_a_refit_clones_the_demonstrations_only_for_a_pretrained_actor(setup, tmp_path, method):
+    _, demos, inits = setup
+    dataset = tmp_path / "online"
+    summary = finetune(
+        FinetuneConfig(
+            method=method,
+            init=inits["pta"] if METHODS[method].pretrained else None,
+            dataset=str(dataset),
+            demonstrations=str(demos),
+            out=str(tmp_path / "run"),
+            episodes=1,
+            unguided_episodes=0,
+            surrogate=SurrogateConfig(label_every_step=True),
+            refit=RefitConfig(every=1, steps=2, final_steps=2, batch_size=8),
+            **SMALL,
+        )
+    )
+    wait_for_writer(dataset)
+    labelled = int(load_transitions(dataset).is_labelled.sum())
+    cloned = int(load_transitions(demos).is_labelled.sum()) if METHODS[method].pretrained else 0
+    assert labelled > 0 and summary["refit_samples"] == labelled + cloned
+
+
 def test_updates_per_step_scales_the_gradient_updates_per_episode(setup, tmp_path):
     _, demos, inits = setup
     counts = {}

@@ -186,11 +186,14 @@ def test_replay_keeps_float_states_and_names_a_wrong_dtype():
         buffer.add(state.astype(np.uint8), [0.1], 1.0, state, False, False, [0.1])
 
 
-def test_pretrain_and_finetune_an_object_level_policy(demos, tmp_path):
+@pytest.mark.parametrize(
+    "kind, method, report_name", [("objects", "pta-rlhg", "tebc"), ("pooled", "pa-rlhg", "bc")]
+)
+def test_pretrain_and_finetune_an_object_level_policy(demos, tmp_path, kind, method, report_name):
     result = pretrain(
         PretrainConfig(
             dataset=str(demos),
-            policy="objects",
+            policy=kind,
             out=str(tmp_path / "bc"),
             steps=300,
             log_every=100,
@@ -198,12 +201,13 @@ def test_pretrain_and_finetune_an_object_level_policy(demos, tmp_path):
         )
     )
     assert result["final_train_loss"] < 0.5 * float(np.var(load_transitions(demos).action))
-    actor = load_policy(tmp_path / "bc" / "pretrained_model", scenario="left_turn", kind="objects")
+    actor = load_policy(tmp_path / "bc" / "pretrained_model", scenario="left_turn", kind=kind)
     assert actor.config.observation == "objects"
+    assert len(actor.encoder.blocks) == (0 if kind == "pooled" else actor.config.layers)
     run = finetune(
         FinetuneConfig(
             scenario="left_turn",
-            method="pta-rlhg",
+            method=method,
             observation="objects",
             init=str(tmp_path / "bc"),
             demonstrations=str(demos),
@@ -214,10 +218,12 @@ def test_pretrain_and_finetune_an_object_level_policy(demos, tmp_path):
         )
     )
     assert run["episodes"] == 2
+    tuned = load_policy(tmp_path / "ft" / "pretrained_model", kind=kind)
+    assert len(tuned.encoder.blocks) == len(actor.encoder.blocks)
     online = load_transitions(tmp_path / "online", observation="objects")
     assert online.state.shape[1:] == (1 + ROAD_USER_ROWS, 5)
     methods = {run.folder.name: run.method for run in discover(tmp_path)}
-    assert methods["bc"] == "tebc", "the report counts the object-level clone as TEBC"
+    assert methods["bc"] == report_name, "the report names the clone by its actor"
     with pytest.raises(ValueError, match="unknown observation"):
         finetune(FinetuneConfig(scenario="left_turn", observation="lidar", out=str(tmp_path)))
 

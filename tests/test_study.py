@@ -1,6 +1,7 @@
 """The study sweep on a local Ray (tiny real trials), its resumption, and the report it feeds."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -103,18 +104,42 @@ def test_a_profiles_training_traffic_reaches_recording_and_fine_tuning_only():
 
     traffic = ("--rear_vacancy", "--density_low")
     _, root, datasets = resolve(StudyConfig(profile="quick"))
-    for trial in plan(PROFILES["quick"], root, datasets):
+    fixed = replace(PROFILES["quick"], rear_vacancy=0.0, finetune_density_low=None)
+    for trial in plan(fixed, root, datasets):
         assert not [a for a in trial.command if a.startswith(traffic)], trial.name
-    varied = replace(PROFILES["quick"], rear_vacancy=0.3, finetune_density_low=0.5)
     expected = {
         ("overtake", "pipeline.record"): {"--rear_vacancy=0.3"},
         ("overtake", "pipeline.finetune"): {"--rear_vacancy=0.3", "--density_low=0.5"},
         ("left_turn", "pipeline.finetune"): {"--density_low=0.5"},  # an overtaking option
     }
-    for trial in plan(varied, root, datasets):
+    for trial in plan(PROFILES["quick"], root, datasets):
         options = {a for a in trial.command if a.startswith(traffic)}
         key = (trial.name.split("/")[0], trial.command[2])
         assert options == expected.get(key, set()), trial.name
+
+
+def test_every_profile_shares_one_set_of_defaults_and_differs_only_in_budget():
+    from dataclasses import asdict
+
+    budget = {"demos", "bc_steps", "episodes", "seeds", "test_episodes", "test_seeds"}
+    budget |= {"scenarios", "methods", "baselines", "probe_episodes", "probed"}
+    budget |= {"record_workers", "extra_blind_spots", "bc_threads", "finetune_threads"}
+    settings = {
+        name: {k: v for k, v in asdict(profile).items() if k not in budget}
+        for name, profile in PROFILES.items()
+    }
+    assert settings["quick"] == settings["paper"] == settings["demo"]
+    profile, root, datasets = resolve(StudyConfig(profile="quick"))
+    commands = {t.name: t.command for t in plan(profile, root, datasets)}
+    for scenario in ("overtake", "left_turn"):
+        assert "--policy=pooled" in commands[f"{scenario}/bc"]
+        assert "--policy=objects" in commands[f"{scenario}/tebc"]
+        for method in ("td3", "rlfd", "hug-rl", "pa-rlhg", "pta-rl", "pta-rlhg"):
+            run = commands[f"{scenario}/{method}-s2"]
+            assert "--observation=objects" in run
+            on_left_turn = "--updates_per_step=0.1" in run
+            assert on_left_turn == (scenario == "left_turn"), "every method on the left turn"
+    assert f"--init={root / 'left_turn' / 'bc'}" in commands["left_turn/pa-rlhg-s0"]
 
 
 def test_a_scenarios_guided_options_and_threads_reach_its_fine_tuning_runs_only():
@@ -148,6 +173,8 @@ def test_a_scenarios_guided_options_and_threads_reach_its_fine_tuning_runs_only(
 
 
 def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
+    from dataclasses import replace
+
     both = ["overtake", "left_turn"]
     profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=both))
     commands = {t.name: t.command for t in plan(profile, root, datasets)}
@@ -163,9 +190,35 @@ def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
     profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=both, demos=5))
     commands = {t.name: t.command for t in plan(profile, root, datasets)}
     assert all("--episodes=5" in commands[f"{s}/record"] for s in both)
-    profile, root, datasets = resolve(StudyConfig(profile="quick"))
-    pixels = {t.name: t.command for t in plan(profile, root, datasets)}
-    assert "--policy=pta" in pixels["overtake/tebc"]
-    assert "--observation=frames" in pixels["overtake/pta-rlhg-s0"]
-    with pytest.raises(ValueError, match="no object-level version"):
-        resolve(StudyConfig(profile="demo", scenarios=["left_turn"], baselines=["bc"]))
+    pixels = replace(PROFILES["quick"], object_scenarios=())
+    commands = {t.name: t.command for t in plan(pixels, root, datasets)}
+    assert "--policy=pta" in commands["overtake/tebc"] and "--policy=cnn" in commands["overtake/bc"]
+    assert "--observation=frames" in commands["overtake/pta-rlhg-s0"]
+
+
+def test_a_tiny_profiles_report_holds_every_method_and_both_scenarios(tmp_path):
+    config = StudyConfig(
+        profile="quick",
+        root=str(tmp_path / "runs"),
+        datasets=str(tmp_path / "data"),
+        seeds=[0],
+        episodes=2,
+        demos=2,
+        bc_steps=10,
+        test_episodes=1,
+        test_seeds=1,
+        probe_episodes=0,
+        extra_blind_spots=[],
+        cpus=2,
+        report_dir=str(tmp_path / "report"),
+    )
+    summary = study(config)
+    assert not summary["failed"] and len(summary["ran"]) == 2 * (1 + 2 + 6 + 8)
+    table = json.loads((Path(summary["report"]).parent / "table_ii.json").read_text())
+    rows = table["road_users"]
+    assert set(rows) == {"td3", "rlfd", "hug-rl", "bc", "tebc", "pa-rlhg", "pta-rl", "pta-rlhg"}
+    for method, row in rows.items():
+        assert set(row) == {"overtake", "left_turn"}, method
+    lines = summary["table"].splitlines()
+    assert "left_turn Succ. (%)" in lines[0] and "overtake Succ. (%)" in lines[0]
+    assert len(lines) == 2 + 8
