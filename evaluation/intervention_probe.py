@@ -23,7 +23,7 @@ person's.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import draccus
@@ -66,7 +66,11 @@ class ProbeConfig:
     density: float = 1.0
     """Traffic density (fine-tuning's)."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
-    """The surrogate's intervention rule (fine-tuning's default)."""
+    """The surrogate's intervention rule (fine-tuning's default), unless ``run_rule``."""
+    run_rule: bool = True
+    """With ``--run``: take over by the run's own rule (its ``config.json``'s ``surrogate``,
+    e.g. danger only), so that the curve counts what the run's guide did; its labels are left
+    out (a probe learns nothing)."""
     threads: int = 1
     """torch CPU threads."""
     device: str = "auto"
@@ -92,6 +96,17 @@ def run_checkpoints(run: Path) -> list[tuple[int, str]]:
     return points
 
 
+def surrogate_rule(config: ProbeConfig) -> SurrogateConfig:
+    """The rule the probe's surrogate takes over by (``run_rule``)."""
+    settings = Path(config.run) / "config.json" if config.run else None
+    if not (config.run_rule and settings and settings.exists()):
+        return config.surrogate
+    saved = json.loads(settings.read_text()).get("surrogate") or {}
+    known = {f.name for f in fields(SurrogateConfig)}
+    rule = SurrogateConfig(**{k: v for k, v in saved.items() if k in known})
+    return replace(rule, label_every_step=False, speed_offsets=[])
+
+
 def probe(config: ProbeConfig) -> list[dict]:
     if config.run:
         points = run_checkpoints(Path(config.run))
@@ -102,6 +117,7 @@ def probe(config: ProbeConfig) -> list[dict]:
     torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
     seeds = evaluation_seeds(PROBE_SEED, config.episodes)
+    rule = surrogate_rule(config)
     results = []
     for episode, path in points:
         actor = load_policy(checkpoint_folder(path), device=device).eval()
@@ -109,7 +125,7 @@ def probe(config: ProbeConfig) -> list[dict]:
         agent = PolicyAgent(actor, noise_std=config.exploration_noise, rng=np.random.default_rng(0))
         # the surrogate reads the simulator: the camera is drawn only for a policy on frames
         env = gym.make(ENV_IDS[scenario], density=config.density, frames=not agent.reads_objects)
-        guide = SurrogateHuman(scenario, config.surrogate)
+        guide = SurrogateHuman(scenario, rule)
         totals = {"interventions": 0, "intervened_steps": 0, "steps": 0, "success": 0}
         reasons: dict[str, int] = {}
         for k, seed in enumerate(tqdm(seeds, desc=f"probe {Path(path).name}")):
@@ -138,7 +154,12 @@ def probe(config: ProbeConfig) -> list[dict]:
     if config.out:
         out = Path(config.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        payload = {"config": asdict(config), "seeds": [seeds[0], seeds[-1]], "results": results}
+        payload = {
+            "config": asdict(config),
+            "surrogate": asdict(rule),
+            "seeds": [seeds[0], seeds[-1]],
+            "results": results,
+        }
         out.write_text(json.dumps(payload, indent=2) + "\n")
         if config.run:
             plot_curve(results, out.with_suffix(".png"), config.run)

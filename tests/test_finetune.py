@@ -379,6 +379,7 @@ def test_each_checkpoint_keeps_its_actor_and_the_probe_draws_the_run(setup, tmp_
             unguided_episodes=1,
             checkpoint_every=1,
             actor_warmup=0,
+            surrogate=SurrogateConfig(danger_only=True, label_every_step=True),
             **SMALL,
         )
     )
@@ -397,3 +398,7 @@ def test_each_checkpoint_keeps_its_actor_and_the_probe_draws_the_run(setup, tmp_
     assert [r["run_episode"] for r in results] == [0, 1, 2, 3]
     assert results[0]["checkpoint"] == inits["pta"]
     assert curve.with_suffix(".png").stat().st_size > 0
+    rule = json.loads(curve.read_text())["surrogate"]
+    assert rule["danger_only"] and not rule["label_every_step"], "the run's rule, no labels"
+    probe(ProbeConfig(run=str(out), episodes=1, out=str(curve), run_rule=False))
+    assert not json.loads(curve.read_text())["surrogate"]["danger_only"]
