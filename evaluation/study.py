@@ -178,6 +178,9 @@ class StudyConfig:
     probe_episodes: int | None = None
     """Intervention-probe episodes per snapshot of each guided run (default - the profile's;
     0 - none)."""
+    refits: int | None = None
+    """Refits of each guided run where the profile refits (default - its ``refits_per_run``;
+    0 - none)."""
     extra_blind_spots: list[str] | None = None
     """Blind-spot modes tested besides the protocol's (default: the profile's; ``[]``: none)."""
     cpus: int | None = None
@@ -231,6 +234,11 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
+    if config.refits is not None:
+        if config.refits < 0:
+            raise ValueError(f"--refits must be 0 or more, got {config.refits}")
+        refits = {s: config.refits for s in profile.refits_per_run if config.refits}
+        profile = replace(profile, refits_per_run=refits)
     unknown = set(profile.methods) - set(METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")

@@ -140,6 +140,12 @@ def test_every_profile_shares_one_set_of_defaults_and_differs_only_in_budget():
             on_left_turn = "--updates_per_step=0.1" in run
             assert on_left_turn == (scenario == "left_turn"), "every method on the left turn"
     assert f"--init={root / 'left_turn' / 'bc'}" in commands["left_turn/pa-rlhg-s0"]
+    assert "--refit.every=20" in commands["left_turn/hug-rl-s1"], "three refits in 60 episodes"
+    assert not [a for a in commands["overtake/hug-rl-s1"] if a.startswith("--refit")]
+    profile, root, datasets = resolve(StudyConfig(profile="quick", refits=0))
+    assert not [a for t in plan(profile, root, datasets) for a in t.command if "refit.every" in a]
+    with pytest.raises(ValueError, match="--refits"):
+        resolve(StudyConfig(refits=-1))
 
 
 def test_a_scenarios_guided_options_and_threads_reach_its_fine_tuning_runs_only():
@@ -208,6 +214,7 @@ def test_a_tiny_profiles_report_holds_every_method_and_both_scenarios(tmp_path):
         test_episodes=1,
         test_seeds=1,
         probe_episodes=0,
+        refits=0,
         extra_blind_spots=[],
         cpus=2,
         report_dir=str(tmp_path / "report"),
