@@ -135,7 +135,7 @@ PROFILES = {
     "paper": Profile(demos=100, bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=3),
     "quick": Profile(demos=100, bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
-                     test_seeds=3),
+                     test_seeds=3, probe_episodes=20),
     "demo": Profile(demos=100, bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
                     baselines=("tebc",), probe_episodes=120, probed=("overtake",),
