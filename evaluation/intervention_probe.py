@@ -66,10 +66,11 @@ class ProbeConfig:
     density: float = 1.0
     """Traffic density (fine-tuning's)."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
-    """The surrogate's intervention rule (fine-tuning's default), unless ``run_rule``."""
+    """The surrogate's intervention rule (fine-tuning's default); a run's own rule replaces it,
+    see below."""
     run_rule: bool = True
-    """With ``--run``: take over by the run's own rule (its ``config.json``'s ``surrogate``,
-    e.g. danger only), so that the curve counts what the run's guide did; its labels are left
+    """Probing a run, take over by the run's own rule (the surrogate of its config.json, such as
+    danger only) instead, so that the curve counts what the run's guide did; its labels are left
     out (a probe learns nothing)."""
     threads: int = 1
     """torch CPU threads."""
