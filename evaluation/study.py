@@ -237,7 +237,7 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     if config.refits is not None:
         if config.refits < 0:
             raise ValueError(f"--refits must be 0 or more, got {config.refits}")
-        refits = {s: config.refits for s in profile.refits_per_run if config.refits}
+        refits = {s: config.refits for s in profile.refits_per_run} if config.refits else {}
         profile = replace(profile, refits_per_run=refits)
     unknown = set(profile.methods) - set(METHODS)
     if unknown:

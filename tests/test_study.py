@@ -203,20 +203,12 @@ def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
 
 
 def test_a_tiny_profiles_report_holds_every_method_and_both_scenarios(tmp_path):
+    every_method = dict(scenarios=None, methods=None, baselines=None)  # the profile's: all
+    cheaper = dict(episodes=2, bc_steps=10, test_episodes=1, probe_episodes=0, refits=0)
     config = StudyConfig(
-        profile="quick",
+        **{**TINY, **every_method, **cheaper, "extra_blind_spots": [], "report": True},
         root=str(tmp_path / "runs"),
         datasets=str(tmp_path / "data"),
-        seeds=[0],
-        episodes=2,
-        demos=2,
-        bc_steps=10,
-        test_episodes=1,
-        test_seeds=1,
-        probe_episodes=0,
-        refits=0,
-        extra_blind_spots=[],
-        cpus=2,
         report_dir=str(tmp_path / "report"),
     )
     summary = study(config)
