@@ -149,14 +149,37 @@ def discover(root: Path) -> list[Run]:
     return list(runs.values())
 
 
+T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+       2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060,
+       2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
+"""Two-sided 95% quantiles of Student's t for 1-30 degrees of freedom."""
+
+
+def t95(dof: float) -> float:
+    """The two-sided 95% t quantile for ``dof`` degrees of freedom (rounded down)."""
+    whole = max(int(dof), 1)
+    return T95[whole - 1] if whole <= len(T95) else 1.96 + 2.4 / whole
+
+
 def t_interval(values: list[float]) -> tuple[float, float]:
     """Mean and half-width of the 95% t-interval (0 with one value)."""
     mean = float(np.mean(values))
     if len(values) < 2:
         return mean, 0.0
-    quantiles = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776, 6: 2.571, 7: 2.447, 8: 2.365}
-    t = quantiles.get(len(values), 1.96 + 2.5 / (len(values) - 1))
-    return mean, float(t * np.std(values, ddof=1) / math.sqrt(len(values)))
+    return mean, float(t95(len(values) - 1) * np.std(values, ddof=1) / math.sqrt(len(values)))
+
+
+def difference_interval(a: list[float], b: list[float]) -> tuple[float, float]:
+    """Mean of ``a`` minus mean of ``b`` and the half-width of Welch's 95% interval on it (0
+    when either side has one value or neither varies)."""
+    diff = float(np.mean(a) - np.mean(b))
+    if len(a) < 2 or len(b) < 2:
+        return diff, 0.0
+    va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
+    if va + vb == 0:
+        return diff, 0.0
+    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    return diff, float(t95(dof) * math.sqrt(va + vb))
 
 
 def blind_spot_of(test: dict) -> str:
@@ -178,7 +201,11 @@ def table_ii(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT) -> dict:
                 units[(run.method, run.scenario)] += test["per_seed"]
     table: dict = defaultdict(dict)
     for (method, scenario), per_seed in units.items():
-        cell = {"units": len(per_seed), "episodes": int(sum(u["episodes"] for u in per_seed))}
+        cell = {
+            "units": len(per_seed),
+            "episodes": int(sum(u["episodes"] for u in per_seed)),
+            "success_units": [100 * u["success_rate"] for u in per_seed],
+        }
         for key, scale in (("collision_rate", 100), ("success_rate", 100), ("distance_mean", 1)):
             mean, half = t_interval([u[key] * scale for u in per_seed])
             cell[key] = {"mean": mean, "ci95": half}
@@ -221,6 +248,72 @@ def table_markdown(table: dict) -> str:
                 f"{d['mean']:.1f} ± {cell['distance_std']:.1f}",
             ]
         lines.append(f"| {METHOD_NAMES.get(method, method)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+GUIDED = ("pta-rlhg", "pa-rlhg", "hug-rl")
+UNGUIDED = ("td3", "rlfd", "pta-rl")
+BC_STARTS = {"pta-rlhg": "tebc", "pa-rlhg": "bc"}
+"""The behaviour-cloning policy each pretrained guided method starts from."""
+
+
+def ordering(table: dict) -> list[dict]:
+    """The paper's Table II ordering in test success, pair by pair per scenario: PTA-RLHG at or
+    above every other method, each guided method above each unguided one, each pretrained
+    guided method above its BC start. A pair is ``beyond_noise`` when Welch's 95% interval on
+    the difference across units excludes 0; pairs with a method not in ``table`` are left out."""
+    claims = [
+        ("PTA-RLHG at or above every other method", "pta-rlhg", m, True)
+        for m in METHOD_ORDER
+        if m != "pta-rlhg"
+    ]
+    claims += [("guided above unguided", g, u, False) for g in GUIDED for u in UNGUIDED]
+    claims += [("pretrained guided above its BC start", g, b, False)
+               for g, b in BC_STARTS.items()]  # fmt: skip
+    pairs = []
+    for scenario in SCENARIOS:
+        for claim, a, b, ties_hold in claims:
+            first, second = table.get(a, {}).get(scenario), table.get(b, {}).get(scenario)
+            if first is None or second is None:
+                continue
+            diff, half = difference_interval(first["success_units"], second["success_units"])
+            holds = diff >= 0 if ties_hold else diff > 0
+            pairs.append({"scenario": scenario, "claim": claim, "method": a, "other": b,
+                          "difference": diff, "ci95": half, "holds": bool(holds),
+                          "beyond_noise": bool(half > 0 and abs(diff) > half)})  # fmt: skip
+    return pairs
+
+
+def ordering_markdown(pairs: list[dict]) -> str:
+    """One row per (scenario, claim): the pairs it holds for and those it fails for."""
+    lines = ["| scenario | claim | holds | fails |", "|---|---|---|---|"]
+    rows: dict[tuple[str, str], dict[bool, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for pair in pairs:
+        noise = "" if pair["beyond_noise"] or not pair["ci95"] else ", within noise"
+        text = (f"{METHOD_NAMES[pair['method']]} - {METHOD_NAMES[pair['other']]}: "
+                f"{pair['difference']:+.1f} ± {pair['ci95']:.1f}{noise}")  # fmt: skip
+        rows[(pair["scenario"], pair["claim"])][pair["holds"]].append(text)
+    for (scenario, claim), split in rows.items():
+        held, failed = "; ".join(split[True]) or "-", "; ".join(split[False]) or "-"
+        lines.append(f"| {scenario} | {claim} | {held} | {failed} |")
+    return "\n".join(lines)
+
+
+def tests_markdown(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT) -> str:
+    """Each tested policy's pooled test result under one blind-spot mode, a row per policy."""
+    lines = ["| Method | scenario | seed | test episodes | Succ. (%) | Coll. (%) | Off route (%) |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    rank = {m: k for k, m in enumerate(METHOD_ORDER)}
+    for run in sorted(runs, key=lambda r: (r.scenario, rank.get(r.method, 99), r.seed)):
+        for test in run.tests:
+            if blind_spot_of(test) != blind_spot:
+                continue
+            pooled = test["pooled"]
+            lines.append(
+                f"| {METHOD_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
+                f"{pooled['episodes']} | {100 * pooled['success_rate']:.1f} | "
+                f"{100 * pooled['collision_rate']:.1f} | {100 * pooled['route_off_rate']:.1f} |"
+            )
     return "\n".join(lines)
 
 
@@ -477,6 +570,8 @@ def report(config: ReportConfig) -> Path:
     tables = {mode: table_ii(runs, mode) for mode in modes}
     made = figures(runs, out, config)
     (out / "table_ii.json").write_text(json.dumps(tables, indent=2) + "\n")
+    pairs = ordering(tables.get(TEST_BLIND_SPOT, {}))
+    (out / "ordering.json").write_text(json.dumps(pairs, indent=2) + "\n")
     lines = [
         f"# {config.title}",
         "",
@@ -505,6 +600,19 @@ def report(config: ReportConfig) -> Path:
             ],
             "",
         ]
+    if pairs:
+        lines += [
+            f"### The paper's ordering, checked (blind spot: {TEST_BLIND_SPOT})",
+            "",
+            "Differences in test success (points): mean over one method's units minus the "
+            "other's, ± Welch's 95% interval; *within noise* where the interval holds 0.",
+            "",
+            ordering_markdown(pairs),
+            "",
+        ]
+    if TEST_BLIND_SPOT in tables:
+        lines += [f"### Each policy's test (blind spot: {TEST_BLIND_SPOT})", "",
+                  tests_markdown(runs), ""]  # fmt: skip
     lines += [
         "The paper's Table II (CARLA, 500 episodes per run, a person as guide), for comparison:",
         "",

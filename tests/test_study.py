@@ -71,6 +71,8 @@ def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study,
     assert collision == pytest.approx(100 * metrics["pooled"]["collision_rate"], abs=0.05)
     assert "| PTA-RLHG | overtake | 0 | 3 | surrogate human (a scripted stand-in" in text
     assert "profile: **quick**" in text
+    assert "| overtake | pretrained guided above its BC start | " in text, "the ordering check"
+    assert "| PTA-RLHG | overtake | 0 | 2 | " in text, "each policy's test"
     protocol, stress = text.index("### Blind spot: road_users"), text.index("### Blind spot: none")
     assert protocol < stress, "the protocol's table comes first"
     figures = ("training-return", "training-distance", "final-episodes", "interventions")
