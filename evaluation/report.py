@@ -317,6 +317,52 @@ def tests_markdown(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT) -> str:
     return "\n".join(lines)
 
 
+def stage_of(trial: str) -> str:
+    """The pipeline stage of a study trial, from its name (``overtake/pta-rlhg-s0/test``)."""
+    parts = trial.split("/")
+    if parts[-1] == "record":
+        return "record"
+    if len(parts) == 2 and parts[-1] in ("bc", "tebc"):
+        return "behaviour cloning"
+    if parts[-1].startswith("test"):
+        return "test"
+    return "probe" if parts[-1] == "probe" else "fine-tuning"
+
+
+def cost_markdown(root: Path) -> str | None:
+    """The study's cost: each sitting's wall time (``study.json``) and the trial time by stage
+    and scenario (every ``trial.json``); None when ``root`` holds no study trial."""
+    times: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for path in root.rglob("trial.json"):
+        trial = json.loads(path.read_text())
+        scenario = trial["trial"].split("/")[0]
+        times[(stage_of(trial["trial"]), scenario)].append(float(trial["seconds"]))
+    if not times:
+        return None
+    lines = []
+    study = root / "study.json"
+    sittings = json.loads(study.read_text()).get("sittings", []) if study.exists() else []
+    for sitting in sittings:
+        lines.append(
+            f"- sitting started {sitting['started']}: {sitting['seconds'] / 60:.1f} min wall time, "
+            f"{sitting['ran']} trials ran, {sitting['skipped']} finished before"
+        )
+    lines += [""] if lines else []
+    lines += ["| stage | scenario | trials | trial time (min) | longest trial (min) |",
+              "|---|---|---|---|---|"]  # fmt: skip
+    stages = ("record", "behaviour cloning", "fine-tuning", "test", "probe")
+    for (stage, scenario), seconds in sorted(
+        times.items(), key=lambda item: (stages.index(item[0][0]), item[0][1])
+    ):
+        lines.append(
+            f"| {stage} | {scenario} | {len(seconds)} | {sum(seconds) / 60:.1f} | "
+            f"{max(seconds) / 60:.1f} |"
+        )
+    total = [t for seconds in times.values() for t in seconds]
+    lines.append(f"| all | | {len(total)} | {sum(total) / 60:.1f} | {max(total) / 60:.1f} |")
+    return "\n".join(lines)
+
+
 def _paper_markdown(methods: list[str]) -> str:
     lines = [
         "| Method | overtake Coll. | overtake Succ. | overtake Dis. | left_turn Coll. | "
@@ -618,6 +664,7 @@ def report(config: ReportConfig) -> Path:
         "",
         _paper_markdown([m for t in tables.values() for m in t]),
         "",
+        *(["## What the study cost", "", cost, ""] if (cost := cost_markdown(root)) else []),
         "## Runs and their guides",
         "",
         "| Method | scenario | seed | episodes | guide | final episodes: return | success |",

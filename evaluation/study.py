@@ -445,21 +445,28 @@ def run_trial(trial: Trial, log_root: Path) -> dict:
         raise RuntimeError(f"trial {trial.name} failed with exit code {code}; see {log}")
     result = {"trial": trial.name, "command": command, "seconds": time.time() - start}
     trial.folder.mkdir(parents=True, exist_ok=True)
-    staging = trial.folder / "trial.json.tmp"
-    staging.write_text(json.dumps(result, indent=2) + "\n")
-    staging.rename(trial.folder / "trial.json")
+    _write_atomically(trial.folder / "trial.json", result)
     return result
+
+
+def _write_atomically(path: Path, content: dict) -> None:
+    """Write JSON through a staging file, so an interrupted write leaves the old file whole."""
+    staging = path.with_name(path.name + ".tmp")
+    staging.write_text(json.dumps(content, indent=2) + "\n")
+    staging.rename(path)
 
 
 def study(config: StudyConfig) -> dict:
     import ray
 
+    began = time.time()
     profile, root, datasets = resolve(config)
     trials = plan(profile, root, datasets, config.device)
     root.mkdir(parents=True, exist_ok=True)
-    (root / "study.json").write_text(
-        json.dumps({"profile": config.profile, "settings": asdict(profile)}, indent=2) + "\n"
-    )
+    record = root / "study.json"
+    sittings = json.loads(record.read_text()).get("sittings", []) if record.exists() else []
+    header = {"profile": config.profile, "settings": asdict(profile)}
+    _write_atomically(record, {**header, "sittings": sittings})
     address = os.environ.get("RAY_ADDRESS")
     ray.init(
         address=address or None,
@@ -501,6 +508,10 @@ def study(config: StudyConfig) -> dict:
             failed.append(name)
             print(f"[{len(finished) + len(failed)}/{len(refs)}] FAILED {name}: {error}", flush=True)
     ray.shutdown()
+    sittings.append({"started": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(began)),
+                     "seconds": round(time.time() - began, 1), "ran": len(finished),
+                     "failed": len(failed), "skipped": len(skipped)})  # fmt: skip
+    _write_atomically(record, {**header, "sittings": sittings})
     summary = {"root": str(root), "skipped": skipped, "ran": finished, "failed": failed}
     if failed:
         raise RuntimeError(

@@ -51,6 +51,8 @@ def test_the_sweep_runs_its_trials_on_ray_and_skips_them_when_rerun(tiny_study):
     (test.folder / "trial.json").unlink()
     third = study(config)
     assert third["ran"] == [test.name]
+    sittings = json.loads((Path(config.root) / "study.json").read_text())["sittings"]
+    assert [(s["ran"], s["skipped"]) for s in sittings] == [(7, 0), (0, 7), (1, 6)]
     run = json.loads((trials[2].folder / "run.json").read_text())
     assert run["episodes"] == 3 and run["surrogate"]
     probe = next(t for t in trials if t.name == "overtake/pta-rlhg-s0/probe")
@@ -73,6 +75,7 @@ def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study,
     assert "profile: **quick**" in text
     assert "| overtake | pretrained guided above its BC start | " in text, "the ordering check"
     assert "| PTA-RLHG | overtake | 0 | 2 | " in text, "each policy's test"
+    assert text.count("- sitting started ") == 3 and "| fine-tuning | overtake | 1 | " in text
     protocol, stress = text.index("### Blind spot: road_users"), text.index("### Blind spot: none")
     assert protocol < stress, "the protocol's table comes first"
     figures = ("training-return", "training-distance", "final-episodes", "interventions")
