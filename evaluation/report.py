@@ -261,7 +261,8 @@ def ordering(table: dict) -> list[dict]:
     """The paper's Table II ordering in test success, pair by pair per scenario: PTA-RLHG at or
     above every other method, each guided method above each unguided one, each pretrained
     guided method above its BC start. A pair is ``beyond_noise`` when Welch's 95% interval on
-    the difference across units excludes 0; pairs with a method not in ``table`` are left out."""
+    the difference across units excludes 0, ``paper_holds`` when the paper's own Table II keeps
+    it (not every pair does); pairs with a method not in ``table`` are left out."""
     claims = [
         ("PTA-RLHG at or above every other method", "pta-rlhg", m, True)
         for m in METHOD_ORDER
@@ -278,9 +279,11 @@ def ordering(table: dict) -> list[dict]:
                 continue
             diff, half = difference_interval(first["success_units"], second["success_units"])
             holds = diff >= 0 if ties_hold else diff > 0
+            paper = PAPER_TABLE_II[a][scenario][1] - PAPER_TABLE_II[b][scenario][1]
             pairs.append({"scenario": scenario, "claim": claim, "method": a, "other": b,
                           "difference": diff, "ci95": half, "holds": bool(holds),
-                          "beyond_noise": bool(half > 0 and abs(diff) > half)})  # fmt: skip
+                          "beyond_noise": bool(half > 0 and abs(diff) > half),
+                          "paper_holds": bool(paper >= 0 if ties_hold else paper > 0)})  # fmt: skip
     return pairs
 
 
@@ -290,6 +293,8 @@ def ordering_markdown(pairs: list[dict]) -> str:
     rows: dict[tuple[str, str], dict[bool, list[str]]] = defaultdict(lambda: defaultdict(list))
     for pair in pairs:
         noise = "" if pair["beyond_noise"] or not pair["ci95"] else ", within noise"
+        if not pair["paper_holds"]:
+            noise += ", fails in the paper too" if not pair["holds"] else ", fails in the paper"
         text = (f"{METHOD_NAMES[pair['method']]} - {METHOD_NAMES[pair['other']]}: "
                 f"{pair['difference']:+.1f} ± {pair['ci95']:.1f}{noise}")  # fmt: skip
         rows[(pair["scenario"], pair["claim"])][pair["holds"]].append(text)
@@ -651,7 +656,8 @@ def report(config: ReportConfig) -> Path:
             f"### The paper's ordering, checked (blind spot: {TEST_BLIND_SPOT})",
             "",
             "Differences in test success (points): mean over one method's units minus the "
-            "other's, ± Welch's 95% interval; *within noise* where the interval holds 0.",
+            "other's, ± Welch's 95% interval; *within noise* where the interval holds 0; *fails "
+            "in the paper* where the paper's own Table II does not keep the pair.",
             "",
             ordering_markdown(pairs),
             "",

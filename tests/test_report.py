@@ -34,6 +34,7 @@ def test_the_ordering_names_what_holds_what_fails_and_what_is_noise():
         "hug-rl": {"left_turn": cell([90, 91, 89]), "overtake": cell([98, 98, 98])},
         "tebc": {"left_turn": cell([70, 80, 75]), "overtake": cell([98, 96, 100])},
         "td3": {"left_turn": cell([20, 30, 25])},
+        "pta-rl": {"left_turn": cell([70, 72, 74])},
     }
     pairs = {(p["scenario"], p["claim"], p["method"], p["other"]): p for p in ordering(table)}
     top = "PTA-RLHG at or above every other method"
@@ -45,8 +46,12 @@ def test_the_ordering_names_what_holds_what_fails_and_what_is_noise():
     start = pairs[("left_turn", "pretrained guided above its BC start", "pta-rlhg", "tebc")]
     assert start["holds"] and not start["beyond_noise"]
     assert ("overtake", top, "pta-rlhg", "td3") not in pairs, "TD3 has no overtaking test"
+    above = pairs[("left_turn", "guided above unguided", "hug-rl", "pta-rl")]
+    assert above["holds"] and not above["paper_holds"], "the paper's Hug-RL is below its PTA-RL"
+    assert hug["paper_holds"]
     assert ("left_turn", "guided above unguided", "pa-rlhg", "td3") not in pairs
     text = ordering_markdown(ordering(table))
     row = next(r for r in text.splitlines() if r.startswith(f"| left_turn | {top}"))
     held, failed = row.split(" | ")[2:4]
     assert "TEBC: +5.0" in held and "within noise" in held and "Hug-RL: -10.0" in failed
+    assert "PTA-RL: +18.0 ± " in text and ", fails in the paper |" in text
