@@ -172,6 +172,12 @@ def _backup_meta(root: Path) -> None:
             tmp = backup / (name + ".tmp")
             shutil.copy2(source, tmp)
             tmp.replace(backup / name)
+    # lerobot rewrites the episode metadata files in place: keep their (small) contents too
+    for source in (root / "meta" / "episodes").glob("chunk-*/file-*.parquet"):
+        kept = backup / source.relative_to(root / "meta")
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source, kept.with_name(kept.name + ".tmp"))
+        kept.with_name(kept.name + ".tmp").replace(kept)
     tmp = backup / "files.json.tmp"
     tmp.write_text(json.dumps(_parquet_files(root)))
     tmp.replace(backup / "files.json")
@@ -192,6 +198,8 @@ def _load_or_repair(root: Path, repo_id: str) -> LeRobotDataset:
     good = set(json.loads((backup / "files.json").read_text()))
     for orphan in set(_parquet_files(root)) - good:
         (root / orphan).unlink()
+    for kept in (backup / "episodes").glob("chunk-*/file-*.parquet"):
+        shutil.copy2(kept, root / "meta" / kept.relative_to(backup))
     return LeRobotDataset(repo_id, root=root)
 
 
@@ -309,6 +317,12 @@ def append_episodes(
         kill_point("dataset_append")
     dataset.finalize()
     _backup_meta(root)
+
+
+def has_good_state(root: Path) -> bool:
+    """Whether an append to ``root`` ever completed: the backup of a whole dataset that
+    :func:`append_episodes` keeps after each finalize (none while the very first is cut off)."""
+    return (Path(root) / "meta" / BACKUP / "files.json").exists()
 
 
 def has_finalized_episodes(root: Path) -> bool:

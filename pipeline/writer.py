@@ -38,6 +38,7 @@ from pipeline.dataset import (
     episode_columns,
     frames_from_columns,
     has_finalized_episodes,
+    has_good_state,
     open_dataset,
     total_episodes,
 )
@@ -88,9 +89,11 @@ class EpisodeWriter:
         self.journal = journal_dir(self.root)
         self._lock = self._acquire_lock()
         try:
-            if self.root.exists() and not self.exists and any(self.journal.glob("episode_*.npz")):
-                # the first write was killed inside lerobot's create() or before its first
-                # finalize(): nothing but a partial skeleton is there; the journal has the data
+            first_cut_off = not self.exists or not has_good_state(self.root)
+            if self.root.exists() and first_cut_off and any(self.journal.glob("episode_*.npz")):
+                # the first write was killed inside lerobot's create() or its first finalize()
+                # (a half-written episodes file, no backup yet): nothing but a partial skeleton
+                # is there; the journal has the data
                 shutil.rmtree(self.root)
             open_dataset(self.root, repo_id, fps, features, task)
             written = total_episodes(self.root)

@@ -230,6 +230,8 @@ def test_a_write_cut_off_is_repaired_on_the_next_open(tmp_path):
     orphan = root / "data" / "chunk-000" / "file-009.parquet"
     orphan.write_bytes(b"PAR1 half a file")  # what a killed writer leaves: no footer
     (root / "meta" / "info.json").write_text("{")  # and metadata cut mid-write
+    episodes_file = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    episodes_file.write_bytes(b"PAR1" + bytes(100))  # lerobot rewrites this one in place
     record(RecordConfig(scenario="overtake", episodes=1, dataset=str(root)))
     dataset = load(root)
     assert dataset.meta.total_episodes == 3 and len(dataset) > frames
@@ -286,7 +288,8 @@ def test_a_journal_entry_already_in_the_dataset_is_not_written_twice(tmp_path):
     )
 
 
-def test_a_first_write_killed_before_finalize_is_replayed_from_the_journal(tmp_path):
+@pytest.mark.parametrize("cut", ["before_finalize", "inside_finalize"])
+def test_a_first_write_killed_before_finalize_is_replayed_from_the_journal(tmp_path, cut):
     env = gym.make(scenarios.ENV_IDS["overtake"])
     frames = run_episode(env, SurrogateHuman("overtake"), 0, seed=30)[0]
     root = tmp_path / "first-killed"
@@ -297,6 +300,10 @@ def test_a_first_write_killed_before_finalize_is_replayed_from_the_journal(tmp_p
     partial.add_frame(frames[0].as_lerobot(env.unwrapped.TASK))
     del partial
     assert (root / "meta" / "info.json").exists()
+    if cut == "inside_finalize":  # the episodes file half-written, as a SIGKILL there leaves it
+        episodes_file = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+        episodes_file.parent.mkdir(parents=True)
+        episodes_file.write_bytes(b"PAR1" + bytes(100))
     journal = journal_dir(root)
     journal.mkdir()
     with (journal / "episode_000000.npz").open("wb") as f:

@@ -52,7 +52,7 @@ def test_the_sweep_runs_its_trials_on_ray_and_skips_them_when_rerun(tiny_study):
     third = study(config)
     assert third["ran"] == [test.name]
     sittings = json.loads((Path(config.root) / "study.json").read_text())["sittings"]
-    assert [(s["ran"], s["skipped"]) for s in sittings] == [(7, 0), (0, 7), (1, 6)]
+    assert [(s["ran"], s["skipped"]) for s in sittings] == [(8, 0), (0, 8), (1, 7)]
     run = json.loads((trials[2].folder / "run.json").read_text())
     assert run["episodes"] == 3 and run["surrogate"]
     probe = next(t for t in trials if t.name == "overtake/pta-rlhg-s0/probe")
