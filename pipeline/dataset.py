@@ -166,18 +166,15 @@ def _backup_meta(root: Path) -> None:
     """Keep the metadata and the list of parquet files of the dataset as it is now."""
     backup = root / "meta" / BACKUP
     backup.mkdir(exist_ok=True)
-    for name in META_FILES:
-        source = root / "meta" / name
-        if source.exists():
-            tmp = backup / (name + ".tmp")
-            shutil.copy2(source, tmp)
-            tmp.replace(backup / name)
     # lerobot rewrites the episode metadata files in place: keep their (small) contents too
-    for source in (root / "meta" / "episodes").glob("chunk-*/file-*.parquet"):
-        kept = backup / source.relative_to(root / "meta")
-        kept.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(source, kept.with_name(kept.name + ".tmp"))
-        kept.with_name(kept.name + ".tmp").replace(kept)
+    episodes = (root / "meta" / "episodes").glob("chunk-*/file-*.parquet")
+    for source in [*(root / "meta" / name for name in META_FILES), *episodes]:
+        if source.exists():
+            kept = backup / source.relative_to(root / "meta")
+            kept.parent.mkdir(parents=True, exist_ok=True)
+            tmp = kept.with_name(kept.name + ".tmp")
+            shutil.copy2(source, tmp)
+            tmp.replace(kept)
     tmp = backup / "files.json.tmp"
     tmp.write_text(json.dumps(_parquet_files(root)))
     tmp.replace(backup / "files.json")

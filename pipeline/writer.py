@@ -54,6 +54,11 @@ def journal_dir(root: Path) -> Path:
     return root.parent / f".{root.name}.journal"
 
 
+def journal_file(journal: Path, index: int) -> Path:
+    """The journal file of episode ``index``."""
+    return journal / f"episode_{index:06d}.npz"
+
+
 def _pending(journal: Path, root: Path) -> list[tuple[int, Path]]:
     """Journaled episodes not yet in the dataset, in order. A journaled episode already in the
     dataset (a crash came before its deletion) is deleted once its summary row is written too:
@@ -89,11 +94,11 @@ class EpisodeWriter:
         self.journal = journal_dir(self.root)
         self._lock = self._acquire_lock()
         try:
-            first_cut_off = not self.exists or not has_good_state(self.root)
-            if self.root.exists() and first_cut_off and any(self.journal.glob("episode_*.npz")):
-                # the first write was killed inside lerobot's create() or its first finalize()
-                # (a half-written episodes file, no backup yet): nothing but a partial skeleton
-                # is there; the journal has the data
+            unfinished = not self.exists or not has_good_state(self.root)
+            if self.root.exists() and unfinished and journal_file(self.journal, 0).exists():
+                # the very first append was killed (inside lerobot's create() or its first
+                # finalize(): no backup yet) and episode 0 is still journaled, so the journal
+                # holds all the dataset has; a dataset of older episodes (from the Hub) is kept
                 shutil.rmtree(self.root)
             open_dataset(self.root, repo_id, fps, features, task)
             written = total_episodes(self.root)
@@ -147,7 +152,7 @@ class EpisodeWriter:
         if not frames:
             raise ValueError("an episode needs at least one frame")
         index = self.next_episode
-        final = self.journal / f"episode_{index:06d}.npz"
+        final = journal_file(self.journal, index)
         tmp = final.with_suffix(".tmp")
         with tmp.open("wb") as f:
             extra = {"summary": np.array(json.dumps({**(summary or {}), "index": index}))}
