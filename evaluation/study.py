@@ -60,10 +60,15 @@ tail, and (``Profile.finetune_options``, every method on the left turn) one TD3 
 steps: neither changed anything measurable here (docs/experiments.md, sessions 18-22)."""
 
 
+DEMONSTRATIONS = {"overtake": 20, "left_turn": 100}
+"""Demonstration episodes recorded per scenario, in every profile. Overtaking's 20 (under three
+minutes of driving, about 38 steps at 5 Hz each) clone to a TEBC at about 95% that the guide's
+takeovers have something to correct; 100 clone to about 98%, leaving fine-tuning nothing to
+show. The left turn's clone needs its 100 (docs/experiments.md, sessions 12 and 26)."""
+
+
 @dataclass(frozen=True)
 class Profile:
-    demos: int
-    """Demonstration episodes recorded per scenario."""
     bc_steps: int
     """Behaviour-cloning gradient steps (batch 128)."""
     episodes: int
@@ -74,6 +79,8 @@ class Profile:
     """Test episodes per evaluation seed."""
     test_seeds: int
     """Evaluation seeds per policy."""
+    demos: dict[str, int] = field(default_factory=lambda: dict(DEMONSTRATIONS))
+    """Per scenario, the demonstration episodes recorded."""
     record_workers: int = 2
     """Processes that drive the demonstrations at once (Ray reserves as many CPUs); the dataset
     is the same for any number."""
@@ -132,11 +139,11 @@ class Profile:
 
 
 PROFILES = {
-    "paper": Profile(demos=100, bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
+    "paper": Profile(bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=3),
-    "quick": Profile(demos=100, bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
+    "quick": Profile(bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=3, probe_episodes=20),
-    "demo": Profile(demos=100, bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
+    "demo": Profile(bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
                     baselines=("tebc",), probe_episodes=120, probed=("overtake",),
                     bc_threads=2, finetune_threads={"left_turn": 2}),
@@ -168,7 +175,7 @@ class StudyConfig:
     episodes: int | None = None
     """Fine-tuning episodes per run (default - the profile's)."""
     demos: int | None = None
-    """Demonstration episodes (default - the profile's)."""
+    """Demonstration episodes of every scenario (default - the profile's, per scenario)."""
     bc_steps: int | None = None
     """Behaviour-cloning steps (default - the profile's)."""
     test_episodes: int | None = None
@@ -225,7 +232,6 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
         "baselines": config.baselines,
         "seeds": config.seeds,
         "episodes": config.episodes,
-        "demos": config.demos,
         "bc_steps": config.bc_steps,
         "test_episodes": config.test_episodes,
         "test_seeds": config.test_seeds,
@@ -234,6 +240,10 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
+    if config.demos is not None:
+        if config.demos < 1:
+            raise ValueError(f"--demos must be 1 or more, got {config.demos}")
+        profile = replace(profile, demos={s: config.demos for s in profile.scenarios})
     if config.refits is not None:
         if config.refits < 0:
             raise ValueError(f"--refits must be 0 or more, got {config.refits}")
@@ -294,7 +304,7 @@ def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> T
         "pipeline.record",
         f"--scenario={scenario}",
         "--guide=surrogate",
-        f"--episodes={profile.demos}",
+        f"--episodes={profile.demos[scenario]}",
         f"--dataset={demos}",
         "--seed=0",
         f"--workers={profile.record_workers}",

@@ -75,7 +75,9 @@ def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study,
     assert "profile: **quick**" in text
     assert "| overtake | pretrained guided above its BC start | " in text, "the ordering check"
     assert "| PTA-RLHG | overtake | 0 | 2 | " in text, "each policy's test"
-    assert text.count("- sitting started ") == 3 and "| fine-tuning | overtake | 1 | " in text
+    sittings = json.loads((Path(config.root) / "study.json").read_text())["sittings"]
+    assert text.count("- sitting started ") == len(sittings), "one line per sitting"
+    assert "| fine-tuning | overtake | 1 | " in text
     protocol, stress = text.index("### Blind spot: road_users"), text.index("### Blind spot: none")
     assert protocol < stress, "the protocol's table comes first"
     figures = ("training-return", "training-distance", "final-episodes", "interventions")
@@ -126,7 +128,7 @@ def test_a_profiles_training_traffic_reaches_recording_and_fine_tuning_only():
 def test_every_profile_shares_one_set_of_defaults_and_differs_only_in_budget():
     from dataclasses import asdict
 
-    budget = {"demos", "bc_steps", "episodes", "seeds", "test_episodes", "test_seeds"}
+    budget = {"bc_steps", "episodes", "seeds", "test_episodes", "test_seeds"}
     budget |= {"scenarios", "methods", "baselines", "probe_episodes", "probed"}
     budget |= {"record_workers", "extra_blind_spots", "bc_threads", "finetune_threads"}
     settings = {
@@ -151,6 +153,8 @@ def test_every_profile_shares_one_set_of_defaults_and_differs_only_in_budget():
     assert not [a for t in plan(profile, root, datasets) for a in t.command if "refit.every" in a]
     with pytest.raises(ValueError, match="--refits"):
         resolve(StudyConfig(refits=-1))
+    with pytest.raises(ValueError, match="--demos must be 1 or more, got 0"):
+        resolve(StudyConfig(demos=0))
 
 
 def test_a_scenarios_guided_options_and_threads_reach_its_fine_tuning_runs_only():
@@ -192,7 +196,8 @@ def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
     for scenario in both:
         assert "--policy=objects" in commands[f"{scenario}/tebc"]
         assert "--observation=objects" in commands[f"{scenario}/pta-rlhg-s0"]
-        assert "--episodes=100" in commands[f"{scenario}/record"]
+    assert "--episodes=20" in commands["overtake/record"]
+    assert "--episodes=100" in commands["left_turn/record"]
     assert (
         "overtake/pta-rlhg-s0/probe" in commands and "left_turn/pta-rlhg-s0/probe" not in commands
     )
