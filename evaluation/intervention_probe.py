@@ -9,7 +9,9 @@
 
 ``--run`` probes a fine-tuning run over its course: the actor it started from (``--init``) and
 the one kept at each checkpoint (``snapshots/episode-NNNN``), and draws the curve beside
-``--out`` (``.png``).
+``--out`` (``.png``). A checkpoint whose weights equal an earlier one's (a pretrained actor
+before its warm-up ends) is not driven again: the episodes are fixed, so its counts are that
+one's (``same_as``).
 
 A fine-tuning run counts its interventions on a new episode each time (reset seed
 ``1000 * (seed + 1) + k``), so a window's mean mixes the policy's progress with how hard those
@@ -22,6 +24,7 @@ person's.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -108,6 +111,15 @@ def surrogate_rule(config: ProbeConfig) -> SurrogateConfig:
     return replace(rule, label_every_step=False, speed_offsets=[])
 
 
+def weights_digest(actor: torch.nn.Module) -> str:
+    """A digest of the actor's parameters and buffers: equal digests, equal policies."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(actor.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
 def probe(config: ProbeConfig) -> list[dict]:
     if config.run:
         points = run_checkpoints(Path(config.run))
@@ -120,9 +132,18 @@ def probe(config: ProbeConfig) -> list[dict]:
     seeds = evaluation_seeds(PROBE_SEED, config.episodes)
     rule = surrogate_rule(config)
     results = []
+    probed: dict[str, dict] = {}
     for episode, path in points:
         actor = load_policy(checkpoint_folder(path), device=device).eval()
         scenario = actor.config.scenario
+        digest = weights_digest(actor)
+        if digest in probed:
+            same = probed[digest]
+            results.append(
+                {**same, "checkpoint": str(path), "run_episode": episode,
+                 "same_as": same["checkpoint"]}
+            )  # fmt: skip
+            continue
         agent = PolicyAgent(actor, noise_std=config.exploration_noise, rng=np.random.default_rng(0))
         # the surrogate reads the simulator: the camera is drawn only for a policy on frames
         env = gym.make(ENV_IDS[scenario], density=config.density, frames=not agent.reads_objects)
@@ -152,6 +173,7 @@ def probe(config: ProbeConfig) -> list[dict]:
                 **totals,
             }
         )
+        probed[digest] = results[-1]
     if config.out:
         out = Path(config.out)
         out.parent.mkdir(parents=True, exist_ok=True)

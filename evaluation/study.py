@@ -116,17 +116,17 @@ class Profile:
     """Torch threads (and Ray CPUs) of each behaviour-cloning trial."""
     finetune_threads: dict[str, int] = field(default_factory=dict)
     """Per scenario, the torch threads (and Ray CPUs) of each fine-tuning run (default 1)."""
-    probe_episodes: int = 40
-    """Episodes of the intervention probe driven by each guided run's initial actor and
-    snapshots, for Fig. 7's curve (0 - no probe)."""
-    probed: tuple[str, ...] | None = None
-    """Scenarios whose guided runs are probed (None - all)."""
+    probe_episodes: dict[str, int] = field(
+        default_factory=lambda: {"overtake": 40, "left_turn": 40}
+    )
+    """Per scenario, the episodes of the intervention probe driven by each guided run's initial
+    actor and snapshots, for Fig. 7's curve (a scenario left out, or 0 - no probe)."""
 
     def observation(self, scenario: str) -> str:
         return "objects" if scenario in self.object_scenarios else "frames"
 
     def probes(self, scenario: str) -> bool:
-        return self.probe_episodes > 0 and (self.probed is None or scenario in self.probed)
+        return self.probe_episodes.get(scenario, 0) > 0
 
     def traffic_options(self, scenario: str, stage: str) -> list[str]:
         """The training-traffic options of ``stage`` (record or finetune) for ``scenario``."""
@@ -142,10 +142,10 @@ PROFILES = {
     "paper": Profile(bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
                      test_seeds=3),
     "quick": Profile(bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
-                     test_seeds=3, probe_episodes=20),
+                     test_seeds=3, probe_episodes={"overtake": 120, "left_turn": 20}),
     "demo": Profile(bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
                     test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
-                    baselines=("tebc",), probe_episodes=120, probed=("overtake",),
+                    baselines=("tebc",), probe_episodes={"overtake": 120},
                     bc_threads=2, finetune_threads={"left_turn": 2}),
 }  # fmt: skip
 """One set of defaults (``Profile``'s: the object-level actors, varied training traffic, the
@@ -183,8 +183,8 @@ class StudyConfig:
     test_seeds: int | None = None
     """Evaluation seeds (default - the profile's)."""
     probe_episodes: int | None = None
-    """Intervention-probe episodes per snapshot of each guided run (default - the profile's;
-    0 - none)."""
+    """Intervention-probe episodes per snapshot of each guided run, in every scenario (default -
+    the profile's, per scenario; 0 - none)."""
     refits: int | None = None
     """Refits of each guided run where the profile refits (default - its ``refits_per_run``;
     0 - none)."""
@@ -235,11 +235,15 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
         "bc_steps": config.bc_steps,
         "test_episodes": config.test_episodes,
         "test_seeds": config.test_seeds,
-        "probe_episodes": config.probe_episodes,
         "extra_blind_spots": config.extra_blind_spots,
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
+    if config.probe_episodes is not None:
+        if config.probe_episodes < 0:
+            raise ValueError(f"--probe_episodes must be 0 or more, got {config.probe_episodes}")
+        episodes = {s: config.probe_episodes for s in profile.scenarios}
+        profile = replace(profile, probe_episodes=episodes)
     if config.demos is not None:
         if config.demos < 1:
             raise ValueError(f"--demos must be 1 or more, got {config.demos}")
@@ -290,7 +294,7 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
                 trials.append(trial)
                 tested.append((trial.name, trial.folder))
                 if METHODS[method].guidance and profile.probes(scenario):
-                    trials.append(_probe_trial(profile, trial, device))
+                    trials.append(_probe_trial(profile, scenario, trial, device))
         trials += [
             trial
             for name, folder in tested
@@ -370,13 +374,13 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
     return Trial(name, folder, command, needs, resumable=True, cpus=threads)
 
 
-def _probe_trial(profile: Profile, run: Trial, device: str) -> Trial:
+def _probe_trial(profile: Profile, scenario: str, run: Trial, device: str) -> Trial:
     """The intervention probe over a guided run: its start and each snapshot, fixed episodes."""
     folder = run.folder / "probe"
     command = PYTHON + [
         "evaluation.intervention_probe",
         f"--run={run.folder}",
-        f"--episodes={profile.probe_episodes}",
+        f"--episodes={profile.probe_episodes[scenario]}",
         f"--out={folder / 'curve.json'}",
         "--threads=1",
         f"--device={device}",

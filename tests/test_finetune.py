@@ -402,3 +402,8 @@ def test_each_checkpoint_keeps_its_actor_and_the_probe_draws_the_run(setup, tmp_
     assert rule["danger_only"] and not rule["label_every_step"], "the run's rule, no labels"
     probe(ProbeConfig(run=str(out), episodes=1, out=str(curve), run_rule=False))
     assert not json.loads(curve.read_text())["surrogate"]["danger_only"]
+    assert not any("same_as" in r for r in results), "every checkpoint's actor differs"
+    twice = probe(ProbeConfig(checkpoints=[inits["pta"], inits["pta"], str(out)], episodes=1))
+    assert twice[1]["same_as"] == inits["pta"] and "same_as" not in twice[2]
+    counts = ("interventions", "steps", "success")
+    assert [twice[1][k] for k in counts] == [twice[0][k] for k in counts]

@@ -129,7 +129,7 @@ def test_every_profile_shares_one_set_of_defaults_and_differs_only_in_budget():
     from dataclasses import asdict
 
     budget = {"bc_steps", "episodes", "seeds", "test_episodes", "test_seeds"}
-    budget |= {"scenarios", "methods", "baselines", "probe_episodes", "probed"}
+    budget |= {"scenarios", "methods", "baselines", "probe_episodes"}
     budget |= {"record_workers", "extra_blind_spots", "bc_threads", "finetune_threads"}
     settings = {
         name: {k: v for k, v in asdict(profile).items() if k not in budget}
@@ -155,6 +155,16 @@ def test_every_profile_shares_one_set_of_defaults_and_differs_only_in_budget():
         resolve(StudyConfig(refits=-1))
     with pytest.raises(ValueError, match="--demos must be 1 or more, got 0"):
         resolve(StudyConfig(demos=0))
+    probes = {
+        t.name: t.command for t in plan(*resolve(StudyConfig(profile="quick"))) if "probe" in t.name
+    }
+    assert "--episodes=120" in probes["overtake/pta-rlhg-s0/probe"]
+    assert "--episodes=20" in probes["left_turn/hug-rl-s2/probe"]
+    fewer = {t.name: t.command for t in plan(*resolve(StudyConfig(probe_episodes=7)))}
+    assert "--episodes=7" in fewer["left_turn/pa-rlhg-s1/probe"]
+    assert not [n for n in plan(*resolve(StudyConfig(probe_episodes=0))) if "probe" in n.name]
+    with pytest.raises(ValueError, match="--probe_episodes must be 0 or more, got -1"):
+        resolve(StudyConfig(probe_episodes=-1))
 
 
 def test_a_scenarios_guided_options_and_threads_reach_its_fine_tuning_runs_only():
