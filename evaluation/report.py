@@ -305,9 +305,10 @@ def ordering_markdown(pairs: list[dict]) -> str:
 
 
 def tests_markdown(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT) -> str:
-    """Each tested policy's pooled test result under one blind-spot mode, a row per policy."""
-    lines = ["| Method | scenario | seed | test episodes | Succ. (%) | Coll. (%) | Off route (%) |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    """Each tested policy's pooled test result under one blind-spot mode, a row per policy, and
+    for a behaviour-cloned one the fraction of its held-out actions' variance it explains."""
+    lines = ["| Method | scenario | seed | test episodes | Succ. (%) | Coll. (%) | Off route (%) "
+             "| held-out var. expl. |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     rank = {m: k for k, m in enumerate(METHOD_ORDER)}
     for run in sorted(runs, key=lambda r: (r.scenario, rank.get(r.method, 99), r.seed)):
         for test in run.tests:
@@ -317,9 +318,19 @@ def tests_markdown(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT) -> str:
             lines.append(
                 f"| {METHOD_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
                 f"{pooled['episodes']} | {100 * pooled['success_rate']:.1f} | "
-                f"{100 * pooled['collision_rate']:.1f} | {100 * pooled['route_off_rate']:.1f} |"
+                f"{100 * pooled['collision_rate']:.1f} | {100 * pooled['route_off_rate']:.1f} | "
+                f"{held_out_explained(run.folder)} |"
             )
     return "\n".join(lines)
+
+
+def held_out_explained(folder: Path) -> str:
+    """A behaviour-cloned policy's held-out variance explained (its ``eval.json``), else -."""
+    path = folder / "eval.json"
+    value = (
+        json.loads(path.read_text()).get("validation_explained_variance") if path.exists() else None
+    )
+    return "-" if value is None else f"{value:.3f}"
 
 
 def stage_of(trial: str) -> str:

@@ -1,6 +1,7 @@
 """The intervention probe on real checkpoints: same episodes for each, takeovers where due."""
 
 import json
+from dataclasses import replace
 
 import torch
 
@@ -22,12 +23,12 @@ def test_the_surrogate_takes_over_from_a_policy_that_never_changes_lane(tmp_path
     save_pretrained(never_steering_actor(), tmp_path / "still" / "pretrained_model")
     out = tmp_path / "probe.json"
     config = ProbeConfig(
-        checkpoints=[str(tmp_path / "still"), str(tmp_path / "still")],
+        checkpoints=[str(tmp_path / "still")],
         episodes=2,
         exploration_noise=0.0,
         out=str(out),
     )
-    first, again = probe(config)
+    (first,), (again,) = probe(config), probe(config)  # driven twice, in two calls
     # the expert steers into lane 2 at once; the agent holds 0: a disagreement every episode
     assert first["interventions"] >= first["episodes"]
     assert first["reasons"].get("disagreement", 0) >= 1
@@ -38,4 +39,6 @@ def test_the_surrogate_takes_over_from_a_policy_that_never_changes_lane(tmp_path
         k: v for k, v in again.items() if k != "checkpoint"
     }, "every checkpoint meets the same episodes, noise and surrogate draws"
     written = json.loads(out.read_text())
-    assert written["seeds"][0] >= 1_000_000 and len(written["results"]) == 2
+    assert written["seeds"][0] >= 1_000_000 and len(written["results"]) == 1
+    _, reused = probe(replace(config, checkpoints=[str(tmp_path / "still")] * 2, out=None))
+    assert reused == {**first, "same_as": first["checkpoint"]}, "equal weights: not driven again"

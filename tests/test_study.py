@@ -75,6 +75,13 @@ def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study,
     assert "profile: **quick**" in text
     assert "| overtake | pretrained guided above its BC start | " in text, "the ordering check"
     assert "| PTA-RLHG | overtake | 0 | 2 | " in text, "each policy's test"
+    tebc = next(t for t in plan(*resolve(config)) if t.name == "overtake/tebc").folder
+    explained = json.loads((tebc / "eval.json").read_text())["validation_explained_variance"]
+    rows = {
+        line.split(" | ")[0]: line for line in text.splitlines() if " | overtake | 0 | 2 |" in line
+    }
+    assert rows["| TEBC"].endswith(f"| {'-' if explained is None else f'{explained:.3f}'} |")
+    assert rows["| PTA-RLHG"].endswith("| - |"), "no held-out fit for a fine-tuned policy"
     sittings = json.loads((Path(config.root) / "study.json").read_text())["sittings"]
     assert text.count("- sitting started ") == len(sittings), "one line per sitting"
     assert "| fine-tuning | overtake | 1 | " in text
