@@ -101,6 +101,8 @@ class Run:
     """metrics.json contents of every evaluation of this run."""
     probe: list[dict] = field(default_factory=list)
     """The intervention probe over the run (``probe/curve.json``): one result per snapshot."""
+    held_out_explained: float | None = None
+    """A behaviour-cloned policy's held-out variance explained (its ``eval.json``)."""
 
 
 def discover(root: Path) -> list[Run]:
@@ -132,10 +134,16 @@ def discover(root: Path) -> list[Run]:
         if not config_path.exists() or (folder / "run.json").exists():
             continue
         policy = json.loads(config_path.read_text())
-        summary = folder / "eval.json"
-        seed = json.loads(summary.read_text()).get("seed", 0) if summary.exists() else 0
+        summary_path = folder / "eval.json"
+        summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
         method = "bc" if policy["kind"] in BASELINE_KINDS else "tebc"
-        runs[folder.resolve()] = Run(folder, policy["scenario"], method, int(seed))
+        runs[folder.resolve()] = Run(
+            folder,
+            policy["scenario"],
+            method,
+            int(summary.get("seed", 0)),
+            held_out_explained=summary.get("validation_explained_variance"),
+        )
     for path in sorted(root.rglob("metrics.json")):
         result = json.loads(path.read_text())
         if "protocol" not in result or "checkpoint" not in result:
@@ -319,18 +327,9 @@ def tests_markdown(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT) -> str:
                 f"| {METHOD_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
                 f"{pooled['episodes']} | {100 * pooled['success_rate']:.1f} | "
                 f"{100 * pooled['collision_rate']:.1f} | {100 * pooled['route_off_rate']:.1f} | "
-                f"{held_out_explained(run.folder)} |"
+                f"{'-' if run.held_out_explained is None else f'{run.held_out_explained:.3f}'} |"
             )
     return "\n".join(lines)
-
-
-def held_out_explained(folder: Path) -> str:
-    """A behaviour-cloned policy's held-out variance explained (its ``eval.json``), else -."""
-    path = folder / "eval.json"
-    value = (
-        json.loads(path.read_text()).get("validation_explained_variance") if path.exists() else None
-    )
-    return "-" if value is None else f"{value:.3f}"
 
 
 def stage_of(trial: str) -> str:
