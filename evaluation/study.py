@@ -239,15 +239,12 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
-    if config.probe_episodes is not None:
-        if config.probe_episodes < 0:
-            raise ValueError(f"--probe_episodes must be 0 or more, got {config.probe_episodes}")
-        episodes = {s: config.probe_episodes for s in profile.scenarios}
-        profile = replace(profile, probe_episodes=episodes)
-    if config.demos is not None:
-        if config.demos < 1:
-            raise ValueError(f"--demos must be 1 or more, got {config.demos}")
-        profile = replace(profile, demos={s: config.demos for s in profile.scenarios})
+    for name, least in (("probe_episodes", 0), ("demos", 1)):  # per-scenario fields
+        value = getattr(config, name)
+        if value is not None:
+            if value < least:
+                raise ValueError(f"--{name} must be {least} or more, got {value}")
+            profile = replace(profile, **{name: {s: value for s in profile.scenarios}})
     if config.refits is not None:
         if config.refits < 0:
             raise ValueError(f"--refits must be 0 or more, got {config.refits}")
