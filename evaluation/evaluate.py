@@ -8,13 +8,16 @@ the camera; reset seeds from ``pipeline.protocol.evaluation_seeds``, disjoint fr
 seed. Writes ``episodes.csv`` (one row per episode, with the smoothness the paper's histograms
 use) and ``metrics.json`` (per evaluation seed, and mean +- std across them); with ``--videos=n``,
 videos of the first n failed and the first n successful episodes into ``videos/``
-(``evaluation.visualize``).
+(``evaluation.visualize``). With ``--same_as=<an earlier test's folder>`` a policy whose weights
+equal the one tested there, under the same protocol, takes that test's episodes instead of
+driving them again (the protocol is deterministic).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -31,7 +34,7 @@ from pipeline.protocol import (
     evaluation_seeds,
     protocol_blind_spot,
 )
-from policies.checkpoint import load_policy
+from policies.checkpoint import load_policy, weights_digest
 from policies.device import resolve_device
 
 
@@ -60,6 +63,13 @@ class EvaluateConfig:
     """Write videos of the first n failed and the first n successful episodes into out/videos/."""
     device: str = "auto"
     """auto|cpu|cuda; auto = CUDA when available."""
+    same_as: str | None = None
+    """An earlier test's folder: where it tested equal weights under this protocol, its episodes
+    are copied as this test's (naming it in ``same_as``) instead of driven again; else driven."""
+
+
+PROTOCOL_FIELDS = ("episodes", "seeds", "density_low", "density_high", "blind_spot")
+"""The settings two tests must share to have the same episodes (with the scenario and weights)."""
 
 
 def default_out(checkpoint: str) -> str:
@@ -82,6 +92,10 @@ def evaluate(config: EvaluateConfig) -> dict:
         checkpoint_folder(config.checkpoint), scenario=config.scenario, device=device
     )
     scenario = actor.config.scenario
+    digest = weights_digest(actor)
+    earlier = same_test(config, scenario, digest)
+    if earlier is not None:
+        return copy_test(config, earlier)
     recorder = None
     if config.videos:
         from evaluation.visualize import SceneRecorder  # its video stack takes seconds to import
@@ -119,6 +133,7 @@ def evaluate(config: EvaluateConfig) -> dict:
         "scenario": scenario,
         "policy": actor.config.kind,
         "guidance": "none",
+        "weights_digest": digest,
         "protocol": asdict(config),
         "pooled": metrics(rows),
         "across_seeds": across,
@@ -126,6 +141,39 @@ def evaluate(config: EvaluateConfig) -> dict:
         "videos": [] if recorder is None else [str(path) for path in recorder.paths],
     }
     write_results(Path(config.out), rows, result)
+    return result
+
+
+def same_test(config: EvaluateConfig, scenario: str, digest: str) -> dict | None:
+    """The result in ``config.same_as`` if it tested these weights (``digest``) on ``scenario``
+    under this protocol and no videos are asked for; None otherwise."""
+    if not config.same_as or config.videos:
+        return None
+    path = Path(config.same_as) / "metrics.json"
+    if not path.exists():
+        raise FileNotFoundError(f"--same_as: {path} is missing (give a test's folder)")
+    earlier = json.loads(path.read_text())
+    protocol = earlier.get("protocol", {})
+    same = all(protocol.get(name) == getattr(config, name) for name in PROTOCOL_FIELDS)
+    if same and earlier.get("scenario") == scenario and earlier.get("weights_digest") == digest:
+        return earlier
+    return None
+
+
+def copy_test(config: EvaluateConfig, earlier: dict) -> dict:
+    """This test's folder from the equal test in ``config.same_as``: its episodes, its metrics
+    under this checkpoint's name."""
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(Path(config.same_as) / "episodes.csv", out / "episodes.csv")
+    result = {
+        **earlier,
+        "checkpoint": str(config.checkpoint),
+        "protocol": asdict(config),
+        "same_as": str(config.same_as),
+        "videos": [],
+    }
+    (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 
@@ -161,6 +209,7 @@ def main() -> None:
         f"destination {pooled['wrong_destination_rate']:.0%}, distance "
         f"{pooled['distance_mean']:.1f} +- {pooled['distance_std']:.1f} m -> "
         f"{Path(config.out) / 'metrics.json'}"
+        + (f" (the episodes of {result['same_as']}: equal weights)" if "same_as" in result else "")
     )
 
 

@@ -24,7 +24,6 @@ person's.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -45,7 +44,7 @@ from pipeline.cli import one_line_errors
 from pipeline.finetune import SNAPSHOTS
 from pipeline.protocol import checkpoint_folder, evaluation_seeds
 from pipeline.rollout import run_episode
-from policies.checkpoint import load_policy
+from policies.checkpoint import load_policy, weights_digest
 from policies.device import resolve_device
 from scenarios import ENV_IDS
 
@@ -109,15 +108,6 @@ def surrogate_rule(config: ProbeConfig) -> SurrogateConfig:
     known = {f.name for f in fields(SurrogateConfig)}
     rule = SurrogateConfig(**{k: v for k, v in saved.items() if k in known})
     return replace(rule, label_every_step=False, speed_offsets=[])
-
-
-def weights_digest(actor: torch.nn.Module) -> str:
-    """A digest of the actor's parameters and buffers: equal digests, equal policies."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(actor.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
 
 
 def probe(config: ProbeConfig) -> list[dict]:

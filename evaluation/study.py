@@ -32,7 +32,7 @@ import draccus
 
 from evaluation.report import ReportConfig, report, table_markdown
 from pipeline.cli import one_line_errors
-from pipeline.finetune import METHODS, OBJECT_KIND
+from pipeline.finetune import METHODS, OBJECT_KIND, FinetuneConfig
 from pipeline.protocol import TEST_BLIND_SPOT
 from pipeline.writer import journal_dir
 from scenarios.config import BLIND_SPOT_MODES
@@ -268,6 +268,7 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
 
 
 PYTHON = [sys.executable, "-m"]
+CHECKPOINT_EVERY = FinetuneConfig.checkpoint_every
 
 
 def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> list[Trial]:
@@ -284,18 +285,22 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
             _bc_trial(profile, scenario, name, root, demos, record.name, device)
             for name in sorted(bc_needed)
         ]
-        tested = [(f"{scenario}/{name}", root / scenario / name) for name in profile.baselines]
+        tested = [
+            (f"{scenario}/{name}", root / scenario / name, None) for name in profile.baselines
+        ]
         for method in profile.methods:
+            start = PRETRAINED_BY.get(method)
+            start = start if start in profile.baselines else None  # a tested start to reuse
             for seed in profile.seeds:
                 trial = _rl_trial(profile, scenario, method, seed, root, datasets, device)
                 trials.append(trial)
-                tested.append((trial.name, trial.folder))
+                tested.append((trial.name, trial.folder, start))
                 if METHODS[method].guidance and profile.probes(scenario):
                     trials.append(_probe_trial(profile, scenario, trial, device))
         trials += [
             trial
-            for name, folder in tested
-            for trial in _test_trials(profile, name, folder, device)
+            for name, folder, start in tested
+            for trial in _test_trials(profile, name, folder, device, start)
         ]
     return trials
 
@@ -363,6 +368,8 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
         if scenario in profile.refits_per_run:
             every = max(1, profile.episodes // profile.refits_per_run[scenario])
             command.append(f"--refit.every={every}")
+            if every < CHECKPOINT_EVERY:  # a snapshot at each refit, none between
+                command.append(f"--checkpoint_every={every}")
     needs = [f"{scenario}/record"]
     if method in PRETRAINED_BY:
         command.append(f"--init={root / scenario / PRETRAINED_BY[method]}")
@@ -385,27 +392,31 @@ def _probe_trial(profile: Profile, scenario: str, run: Trial, device: str) -> Tr
     return Trial(f"{run.name}/probe", folder, command, needs=[run.name])
 
 
-def _test_trials(profile: Profile, name: str, folder: Path, device: str) -> list[Trial]:
+def _test_trials(
+    profile: Profile, name: str, folder: Path, device: str, start: str | None = None
+) -> list[Trial]:
+    """The tests of the policy in ``folder``; a run pretrained from the tested baseline
+    ``start`` reuses its start's test where its actor never moved (``evaluate --same_as``)."""
     modes = [("test", TEST_BLIND_SPOT)]
     modes += [(f"test-{m}", m) for m in profile.extra_blind_spots]
-    return [
-        Trial(
-            f"{name}/{subfolder}",
-            folder / subfolder,
-            PYTHON
-            + [
-                "evaluation.evaluate",
-                f"--checkpoint={folder}",
-                f"--episodes={profile.test_episodes}",
-                f"--seeds={profile.test_seeds}",
-                f"--blind_spot={mode}",
-                f"--out={folder / subfolder}",
-                f"--device={device}",
-            ],
-            needs=[name],
-        )
-        for subfolder, mode in modes
-    ]
+    trials = []
+    for subfolder, mode in modes:
+        command = PYTHON + [
+            "evaluation.evaluate",
+            f"--checkpoint={folder}",
+            f"--episodes={profile.test_episodes}",
+            f"--seeds={profile.test_seeds}",
+            f"--blind_spot={mode}",
+            f"--out={folder / subfolder}",
+            f"--device={device}",
+        ]
+        needs = [name]
+        if start is not None:
+            start_name = f"{name.split('/')[0]}/{start}"
+            command.append(f"--same_as={folder.parent / start / subfolder}")
+            needs.append(f"{start_name}/{subfolder}")
+        trials.append(Trial(f"{name}/{subfolder}", folder / subfolder, command, needs=needs))
+    return trials
 
 
 def trial_progress(trial: Trial) -> str:

@@ -13,6 +13,7 @@ leaves the previous file, never half of one.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -172,3 +173,12 @@ def load_training_state(path_or_repo_id: str | os.PathLike) -> dict | None:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch.load raises many types for a damaged pickle
         raise CheckpointError(f"{path} is corrupt: {error}") from error
+
+
+def weights_digest(actor: torch.nn.Module) -> str:
+    """A digest of the actor's parameters and buffers: equal digests, equal policies."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(actor.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()

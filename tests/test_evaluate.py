@@ -40,6 +40,37 @@ def test_evaluation_writes_every_metric_under_the_test_protocol(tmp_path):
     assert all(float(r["smoothness"]) >= 0.0 for r in rows)
 
 
+def test_a_policy_with_the_weights_of_an_earlier_test_takes_its_episodes(tmp_path):
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    actor = make_actor(PolicyConfig(kind="cnn"))
+    for name in ("first", "same"):
+        save_pretrained(actor, tmp_path / name / "pretrained_model")
+    torch.manual_seed(1)
+    save_pretrained(make_actor(PolicyConfig(kind="cnn")), tmp_path / "other" / "pretrained_model")
+
+    def test(name, out, **options):
+        settings = dict(checkpoint=str(tmp_path / name), episodes=2, seeds=1, out=str(out))
+        return evaluate(EvaluateConfig(**{**settings, **options}))
+
+    earlier = tmp_path / "first-test"
+    first = test("first", earlier)
+    copied = test("same", tmp_path / "copied", same_as=str(earlier))
+    driven = test("same", tmp_path / "driven")
+    assert copied["same_as"] == str(earlier) and "same_as" not in driven
+    assert copied["pooled"] == driven["pooled"] == first["pooled"], "the copy is what driving gives"
+    copy_rows = (tmp_path / "copied" / "episodes.csv").read_text()
+    assert copy_rows == (tmp_path / "driven" / "episodes.csv").read_text()
+    assert json.loads((tmp_path / "copied" / "metrics.json").read_text())["checkpoint"].endswith(
+        "same"
+    )
+    assert "same_as" not in test("other", tmp_path / "o", same_as=str(earlier)), "other weights"
+    longer = test("same", tmp_path / "longer", episodes=3, same_as=str(earlier))
+    assert "same_as" not in longer and longer["pooled"]["episodes"] == 3, "another protocol"
+    with pytest.raises(FileNotFoundError, match="--same_as"):
+        test("same", tmp_path / "x", same_as=str(tmp_path / "nowhere"))
+
+
 def test_a_checkpoint_of_another_scenario_is_refused(tmp_path):
     save_pretrained(make_actor(PolicyConfig(kind="pta")), tmp_path / "ckpt")
     with pytest.raises(CheckpointError, match="left_turn"):

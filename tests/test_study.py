@@ -53,6 +53,11 @@ def test_the_sweep_runs_its_trials_on_ray_and_skips_them_when_rerun(tiny_study):
     assert third["ran"] == [test.name]
     sittings = json.loads((Path(config.root) / "study.json").read_text())["sittings"]
     assert [(s["ran"], s["skipped"]) for s in sittings] == [(8, 0), (0, 8), (1, 7)]
+    # 3 episodes are inside the critic warm-up: the actor has not moved, so its start's episodes
+    start = next(t for t in trials if t.name == "overtake/tebc/test").folder
+    reused = json.loads((test.folder / "metrics.json").read_text())
+    assert reused["same_as"] == str(start)
+    assert (test.folder / "episodes.csv").read_bytes() == (start / "episodes.csv").read_bytes()
     run = json.loads((trials[2].folder / "run.json").read_text())
     assert run["episodes"] == 3 and run["surrogate"]
     probe = next(t for t in trials if t.name == "overtake/pta-rlhg-s0/probe")
@@ -156,6 +161,17 @@ def test_every_profile_shares_one_set_of_defaults_and_differs_only_in_budget():
     assert f"--init={root / 'left_turn' / 'bc'}" in commands["left_turn/pa-rlhg-s0"]
     assert "--refit.every=20" in commands["left_turn/hug-rl-s1"], "three refits in 60 episodes"
     assert not [a for a in commands["overtake/hug-rl-s1"] if a.startswith("--refit")]
+    assert "--checkpoint_every=20" in commands["left_turn/hug-rl-s1"], "a snapshot at each refit"
+    assert not [a for a in commands["overtake/hug-rl-s1"] if a.startswith("--checkpoint_every")]
+    tests = {t.name: t for t in plan(profile, root, datasets) if t.name.endswith("/test")}
+    start_test = root / "left_turn" / "tebc" / "test"
+    assert f"--same_as={start_test}" in tests["left_turn/pta-rl-s2/test"].command
+    assert "left_turn/tebc/test" in tests["left_turn/pta-rl-s2/test"].needs
+    assert (
+        f"--same_as={root / 'overtake' / 'bc' / 'test'}"
+        in tests["overtake/pa-rlhg-s0/test"].command
+    )
+    assert not [a for a in tests["left_turn/hug-rl-s0/test"].command if "same_as" in a]
     profile, root, datasets = resolve(StudyConfig(profile="quick", refits=0))
     assert not [a for t in plan(profile, root, datasets) for a in t.command if "refit.every" in a]
     with pytest.raises(ValueError, match="--refits"):
