@@ -534,13 +534,19 @@ class OnlineLoop:
         return min(episodes, self.tail_start) // every if every else 0
 
     def refit(self, progress: Progress) -> Progress:
-        """Clone the actor on every label so far (``pipeline.refit``), then checkpoint."""
+        """Clone the actor on every label so far (``pipeline.refit``), then checkpoint; with no
+        label yet (a from-scratch actor that its guide has not taken over from) the round is
+        counted and skipped."""
         config = self.config
         t0 = time.perf_counter()
         seed = 1000 * config.seed + progress.refits
         final = progress.refits + 1 == self.refits_due(config.episodes)
         settings = config.refit.for_refit(final)
-        result = refit(self.learner, self.labels.transitions(), settings, seed)
+        if len(self.labels):
+            result = refit(self.learner, self.labels.transitions(), settings, seed)
+        else:  # a from-scratch actor whose guide has not taken over yet: nothing to clone
+            tqdm.write(f"refit {progress.refits + 1} skipped: no labelled state yet")
+            result = {"refit_samples": 0, "refit_steps": 0}
         self.timing["refit_s"] += time.perf_counter() - t0
         self.timing["refit_samples"] = result["refit_samples"]
         for key, value in result.items():

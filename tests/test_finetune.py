@@ -305,6 +305,30 @@ def test_a_refit_clones_the_demonstrations_only_for_a_pretrained_actor(setup, tm
     assert labelled > 0 and summary["refit_samples"] == labelled + cloned
 
 
+def test_a_refit_before_any_takeover_of_a_from_scratch_run_is_skipped(setup, tmp_path):
+    _, demos, _ = setup
+    never = SurrogateConfig(
+        danger_only=True, ttc_threshold=0.0, lateral_limit=1e9, heading_limit=1e9
+    )
+    out = tmp_path / "run"
+    summary = finetune(
+        FinetuneConfig(
+            method="hug-rl",
+            dataset=str(tmp_path / "online"),
+            demonstrations=str(demos),
+            out=str(out),
+            episodes=2,
+            unguided_episodes=0,
+            surrogate=never,
+            refit=RefitConfig(every=1, steps=2, batch_size=8),
+            **SMALL,
+        )
+    )
+    assert [int(r["interventions"]) for r in rows(out)] == [0, 0], "the guide never took over"
+    assert summary["refits"] == 2 and summary["refit_samples"] == 0
+    assert load_training_state(out / "pretrained_model")["refits"] == 2
+
+
 def test_updates_per_step_scales_the_gradient_updates_per_episode(setup, tmp_path):
     _, demos, inits = setup
     counts = {}
