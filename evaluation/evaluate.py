@@ -64,8 +64,8 @@ class EvaluateConfig:
     device: str = "auto"
     """auto|cpu|cuda; auto = CUDA when available."""
     same_as: str | None = None
-    """An earlier test's folder: where it tested equal weights under this protocol, its episodes
-    are copied as this test's (naming it in ``same_as``) instead of driven again; else driven."""
+    """An earlier test's folder to reuse - where it tested equal weights under this protocol, its
+    episodes are copied as this test's (naming it in ``same_as``) instead of driven again."""
 
 
 PROTOCOL_FIELDS = ("episodes", "seeds", "density_low", "density_high", "blind_spot")
