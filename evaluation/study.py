@@ -289,8 +289,8 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
             (f"{scenario}/{name}", root / scenario / name, None) for name in profile.baselines
         ]
         for method in profile.methods:
-            start = PRETRAINED_BY.get(method)
-            start = start if start in profile.baselines else None  # a tested start to reuse
+            bc = PRETRAINED_BY.get(method)  # a tested start: its trial name and folder
+            start = (f"{scenario}/{bc}", root / scenario / bc) if bc in profile.baselines else None
             for seed in profile.seeds:
                 trial = _rl_trial(profile, scenario, method, seed, root, datasets, device)
                 trials.append(trial)
@@ -393,10 +393,11 @@ def _probe_trial(profile: Profile, scenario: str, run: Trial, device: str) -> Tr
 
 
 def _test_trials(
-    profile: Profile, name: str, folder: Path, device: str, start: str | None = None
+    profile: Profile, name: str, folder: Path, device: str, start: tuple[str, Path] | None = None
 ) -> list[Trial]:
-    """The tests of the policy in ``folder``; a run pretrained from the tested baseline
-    ``start`` reuses its start's test where its actor never moved (``evaluate --same_as``)."""
+    """The tests of the policy in ``folder``; a run pretrained from a tested baseline (``start``:
+    its trial name and folder) reuses its start's test where its actor never moved
+    (``evaluate --same_as``)."""
     modes = [("test", TEST_BLIND_SPOT)]
     modes += [(f"test-{m}", m) for m in profile.extra_blind_spots]
     trials = []
@@ -412,8 +413,8 @@ def _test_trials(
         ]
         needs = [name]
         if start is not None:
-            start_name = f"{name.split('/')[0]}/{start}"
-            command.append(f"--same_as={folder.parent / start / subfolder}")
+            start_name, start_folder = start
+            command.append(f"--same_as={start_folder / subfolder}")
             needs.append(f"{start_name}/{subfolder}")
         trials.append(Trial(f"{name}/{subfolder}", folder / subfolder, command, needs=needs))
     return trials
