@@ -57,8 +57,7 @@ class SurrogateConfig:
     """Danger - imminent route-off when |heading error| exceeds this [rad]."""
     danger_disagreement: float = 0.2
     """In danger, take over only if the agent's action is this far from the expert's (a person
-    does not grab the wheel while the agent is already doing the right thing). Pedals are
-    compared by what they do over the step - at a standstill every brake holds the car."""
+    does not grab the wheel while the agent is already doing the right thing)."""
     disagreement: float = 0.5
     """Disagreement - |expert action - agent action| above this counts as disagreeing."""
     disagreement_steps: int = 3
@@ -225,14 +224,16 @@ class SurrogateHuman:
         if self._in_control_reason is not None:
             self._held += 1
             calm = not self._danger(env)
-            agrees = c.danger_only or self._gap(env, expert_action, agent_action) < c.disagreement
+            agrees = (
+                c.danger_only or abs(float(expert_action[0] - agent_action[0])) < c.disagreement
+            )
             if self._held >= c.min_hold and calm and agrees:
                 self._in_control_reason = None
             else:
                 return self._drive(expert_action, self._in_control_reason)
         if not self.willing:
             return self._leave(expert_action)
-        gap = self._gap(env, expert_action, agent_action)
+        gap = abs(float(expert_action[0] - agent_action[0]))
         self._disagreeing = self._disagreeing + 1 if gap > c.disagreement else 0
         if self._pending is None:
             if gap > c.danger_disagreement and self._danger(env):
@@ -248,18 +249,6 @@ class SurrogateHuman:
                 return self._drive(expert_action, reason)
             self._pending = (steps - 1, reason)
         return self._leave(expert_action)
-
-    @staticmethod
-    def _gap(env, expert_action: np.ndarray, agent_action: np.ndarray) -> float:
-        """How far the agent's action is from the expert's, by what each does over the step: a
-        pedal ego's pedals as ``PedalEgo.effective_pedal`` (two brakes that both hold a stopped
-        car agree), a steering wheel as it is."""
-        expert, agent = float(expert_action[0]), float(agent_action[0])
-        vehicle = env.unwrapped.vehicle
-        if hasattr(vehicle, "effective_pedal"):
-            dt = 1 / env.unwrapped.config["policy_frequency"]
-            expert, agent = vehicle.effective_pedal(expert, dt), vehicle.effective_pedal(agent, dt)
-        return abs(expert - agent)
 
     def _demonstrate(self, expert_action: np.ndarray) -> GuideDecision:
         """A demonstration step: the expert's action, or a perturbation's; the expert labels it."""

@@ -60,12 +60,6 @@ class PedalEgo(ControlledVehicle):
     def pedal_acceleration(self, pedal: float) -> float:
         return pedal * (self.THROTTLE_MAX if pedal >= 0 else self.BRAKE_MAX)
 
-    def effective_pedal(self, pedal: float, dt: float) -> float:
-        """The pedal that does what ``pedal`` does over the next ``dt`` seconds: a brake harder
-        than the one that stops the car within ``dt`` stops it the same way (it never
-        reverses), so at a standstill every brake is a pedal of 0."""
-        return max(float(pedal), -self.speed / (self.BRAKE_MAX * dt))
-
     def act(self, action=None) -> None:
         if self.crashed:
             Vehicle.act(self, {"steering": 0.0, "acceleration": 0.0})

@@ -369,24 +369,3 @@ def test_a_danger_only_surrogate_leaves_a_disagreeing_agent_be_until_danger():
     assert not all(takeovers[takeovers.index(True) :])  # hands back once calm, though disagreeing
     guide = SurrogateHuman("left_turn", SurrogateConfig(danger_only=True))
     assert guide.settings == {"danger_only": True, "speed_offsets": [-3.0, -1.5, 1.5, 3.0]}
-
-
-def test_two_brakes_that_both_hold_a_stopped_car_agree():
-    """The surrogate compares pedals by what they do: at a standstill every brake holds the
-    car, so a softer brake than the expert's is no reason to take over; moving, it is."""
-    env = gym.make(scenarios.ENV_IDS["left_turn"])
-    env.reset(seed=3)
-    ego, dt = env.unwrapped.vehicle, 1 / env.unwrapped.config["policy_frequency"]
-    brake, soft, go = (np.array([p], np.float32) for p in (-1.0, -0.3, 0.5))
-    ego.speed = 0.0
-    assert ego.effective_pedal(-1.0, dt) == 0.0 and ego.effective_pedal(0.5, dt) == 0.5
-    assert SurrogateHuman._gap(env, brake, soft) == 0.0
-    assert SurrogateHuman._gap(env, brake, go) == pytest.approx(0.5)
-    ego.speed = 0.6  # a full brake stops it within the step; half of it does too
-    assert ego.effective_pedal(-1.0, dt) == ego.effective_pedal(-0.5, dt) == pytest.approx(-0.5)
-    assert SurrogateHuman._gap(env, brake, soft) == pytest.approx(0.2)
-    ego.speed = 8.0
-    assert SurrogateHuman._gap(env, brake, soft) == pytest.approx(0.7)
-    overtaking = gym.make(scenarios.ENV_IDS["overtake"])
-    overtaking.reset(seed=0)  # a steering wheel is compared as it is
-    assert SurrogateHuman._gap(overtaking, brake, soft) == pytest.approx(0.7)
