@@ -10,9 +10,6 @@ import numpy as np
 SPEED_LABELS = 4
 """The most counterfactual speed labels a step carries (``GuideDecision.speed_labels``; the
 datasets' ``complementary_info.speed_labels`` has this many rows)."""
-PLACE_LABELS = 4
-"""The most counterfactual place labels a step carries (``GuideDecision.place_labels``; the
-datasets' ``complementary_info.place_labels`` has this many rows)."""
 
 
 @dataclass(frozen=True)
@@ -33,10 +30,6 @@ class GuideDecision:
     speed_labels: np.ndarray | None = None
     """(K, 2) rows of (ego speed [m/s], action): what the guide would do in this scene at other
     speeds of the ego (the surrogate's ``speed_offsets``; K <= ``SPEED_LABELS``). None - none."""
-    place_labels: np.ndarray | None = None
-    """(M, 4) rows of (shift along the ego's route [m], the ego's displacement x, y [m, world
-    axes], action): what the guide would do in this scene with the ego that far along its route
-    at its speed (the surrogate's ``place_offsets``; M <= ``PLACE_LABELS``). None - none."""
 
 
 class SessionEnded(KeyboardInterrupt):

@@ -9,7 +9,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from guides.base import PLACE_LABELS, SPEED_LABELS, GuideDecision
+from guides.base import SPEED_LABELS, GuideDecision
 from scenarios.base import STATE_FIELDS
 from scenarios.experts import PERCEPTIONS, make_expert
 
@@ -33,9 +33,6 @@ SURROGATE_STYLE = {"overtake": "standard", "left_turn": "cautious"}
 SURROGATE_SPEED_OFFSETS = {"left_turn": (-3.0, -1.5, 1.5, 3.0)}
 """The counterfactual speed labels each scenario's surrogate gives by default [m/s offsets]:
 the left turn's pedal; none on overtaking, whose expert steers."""
-SURROGATE_PLACE_OFFSETS = {"left_turn": (-4.0, -2.0, 2.0, 4.0)}
-"""The counterfactual place labels each scenario's surrogate gives by default [m along the
-ego's route]: the left turn's pedal; none on overtaking."""
 
 
 @dataclass
@@ -98,12 +95,6 @@ class SurrogateConfig:
     range; at most ``SPEED_LABELS`` offsets), so that cloning learns how the pedal depends on
     the speed from states a few m/s faster or slower than the ones driven. None - the
     scenario's (``SURROGATE_SPEED_OFFSETS``); [] - none. A script can; a person cannot."""
-    place_offsets: list[float] | None = None
-    """Counterfactual labels (the left turn) - at every step it labels, also say what its expert
-    would do in the same scene, knowing the same road users, had the ego been this many metres
-    further along its route at its speed (at most ``PLACE_LABELS``; places off the route or on
-    a road user are skipped), so that cloning learns how the pedal depends on where the ego is
-    relative to the gap. None - the scenario's (``SURROGATE_PLACE_OFFSETS``); [] - none."""
     seed: int = 0
     """Seed of the noise, fatigue and perturbation draws; each episode draws from its own stream
     (``seed``, episode index), so that an episode is the same whichever episodes came before it
@@ -150,16 +141,6 @@ class SurrogateHuman:
             raise ValueError(f"speed_offsets takes at most {SPEED_LABELS} offsets")
         if self.speed_offsets and scenario != "left_turn":
             raise ValueError("speed_offsets label the left turn's pedal; overtaking steers")
-        places = self.config.place_offsets
-        self.place_offsets = tuple(
-            SURROGATE_PLACE_OFFSETS.get(scenario, ()) if places is None else places
-        )
-        if len(self.place_offsets) > PLACE_LABELS:
-            raise ValueError(f"place_offsets takes at most {PLACE_LABELS} offsets")
-        if 0.0 in self.place_offsets:
-            raise ValueError("place_offsets must not hold 0 (the ego's own place)")
-        if self.place_offsets and scenario != "left_turn":
-            raise ValueError("place_offsets label the left turn's pedal; overtaking steers")
         self.expert = make_expert(scenario, perception=perception, **STYLES[style])
         self.reset(0)
 
@@ -182,8 +163,6 @@ class SurrogateHuman:
             settings["danger_only"] = True
         if self.speed_offsets:
             settings["speed_offsets"] = list(self.speed_offsets)
-        if self.place_offsets:
-            settings["place_offsets"] = list(self.place_offsets)
         if c.perturbation_rate > 0:
             settings["perturbation_rate"] = c.perturbation_rate
             settings["perturbation_steps"] = c.perturbation_steps
@@ -214,22 +193,14 @@ class SurrogateHuman:
         return np.clip(action + noise, -1.0, 1.0).astype(np.float32)
 
     def __call__(self, env, agent_action: np.ndarray | None) -> GuideDecision:
-        if not (self.speed_offsets or self.place_offsets):
+        if not self.speed_offsets:
             return self._decide(self.expert(env), env, agent_action)
         speeds = self._label_speeds(env)
-        expert_action, pedals, place_pedals, moved = self.expert.counterfactuals(
-            env, speeds, self.place_offsets
-        )
+        expert_action, pedals = self.expert.act_at_speeds(env, speeds)
         decision = self._decide(expert_action, env, agent_action)
         if decision.takeover or decision.label is not None:
             rows = np.stack([speeds, pedals], axis=1).astype(np.float32).reshape(-1, 2)
-            places = np.column_stack([self.place_offsets, moved, place_pedals]).reshape(-1, 4)
-            places = places[~np.isnan(places[:, 3])].astype(np.float32)
-            decision = replace(
-                decision,
-                speed_labels=rows if self.speed_offsets else None,
-                place_labels=places if self.place_offsets else None,
-            )
+            decision = replace(decision, speed_labels=rows)
         return decision
 
     def _label_speeds(self, env) -> np.ndarray:

@@ -21,7 +21,7 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import datasets
-from guides.base import PLACE_LABELS, SPEED_LABELS
+from guides.base import SPEED_LABELS
 from pipeline.faults import kill_point
 from scenarios.base import ROAD_USER_FIELDS, ROAD_USER_ROWS, STATE_FIELDS
 
@@ -83,11 +83,6 @@ def features_for(scenario_action: str, image_shape: tuple[int, int, int] = (45, 
             "shape": (SPEED_LABELS, 2),
             "names": ["label", "field"],
         },
-        "complementary_info.place_labels": {
-            "dtype": "float32",
-            "shape": (PLACE_LABELS, 4),
-            "names": ["label", "field"],
-        },
         "complementary_info.collision": flag,
         "complementary_info.is_success": flag,
         "complementary_info.distance": scalar,
@@ -116,14 +111,9 @@ class Frame:
     speed_labels: np.ndarray | None = None
     """(``SPEED_LABELS``, 2) rows of (ego speed [m/s], the guide's action at that speed) in this
     scene; a speed of -1 marks an empty row (default - none; see :func:`pad_speed_labels`)."""
-    place_labels: np.ndarray | None = None
-    """(``PLACE_LABELS``, 4) rows of (shift along the ego's route [m], the ego's displacement x,
-    y [m], the guide's action there) in this scene; a shift of 0 marks an empty row (default -
-    none; see :func:`pad_place_labels`)."""
 
     def __post_init__(self) -> None:
         self.speed_labels = pad_speed_labels(self.speed_labels)
-        self.place_labels = pad_place_labels(self.place_labels)
         if self.guide_action is None:
             self.guide_action = self.action
         if self.is_labelled is None:
@@ -144,7 +134,6 @@ class Frame:
             "complementary_info.guide_action": np.asarray(self.guide_action, np.float32).reshape(1),
             "complementary_info.is_labelled": np.array([self.is_labelled], bool),
             "complementary_info.speed_labels": self.speed_labels,
-            "complementary_info.place_labels": self.place_labels,
             "complementary_info.collision": np.array([self.collision], bool),
             "complementary_info.is_success": np.array([self.is_success], bool),
             "complementary_info.distance": np.array([self.distance], np.float32),
@@ -161,18 +150,6 @@ def pad_speed_labels(rows: np.ndarray | None) -> np.ndarray:
         rows = np.asarray(rows, np.float32).reshape(-1, 2)
         if len(rows) > SPEED_LABELS:
             raise ValueError(f"at most {SPEED_LABELS} speed labels per step, got {len(rows)}")
-        block[: len(rows)] = rows
-    return block
-
-
-def pad_place_labels(rows: np.ndarray | None) -> np.ndarray:
-    """A step's counterfactual place labels (M, 4) as the dataset's fixed (``PLACE_LABELS``, 4)
-    float32 block, the empty rows all zero (shift 0; none: all empty)."""
-    block = np.zeros((PLACE_LABELS, 4), np.float32)
-    if rows is not None:
-        rows = np.asarray(rows, np.float32).reshape(-1, 4)
-        if len(rows) > PLACE_LABELS:
-            raise ValueError(f"at most {PLACE_LABELS} place labels per step, got {len(rows)}")
         block[: len(rows)] = rows
     return block
 
@@ -267,7 +244,6 @@ COLUMNS = {
     "guide_action": np.float32,
     "is_labelled": bool,
     "speed_labels": np.float32,
-    "place_labels": np.float32,
     "collision": bool,
     "is_success": bool,
     "distance": np.float32,
@@ -278,7 +254,7 @@ def episode_columns(frames: list[Frame]) -> dict[str, np.ndarray]:
     """One episode as column arrays (the journal's on-disk form)."""
     return {
         name: np.stack([np.asarray(getattr(f, name), dtype).reshape(-1) for f in frames])
-        if name not in ("image", "state", "objects", "speed_labels", "place_labels")
+        if name not in ("image", "state", "objects", "speed_labels")
         else np.stack([np.asarray(getattr(f, name), dtype) for f in frames])
         for name, dtype in COLUMNS.items()
     }
@@ -293,9 +269,8 @@ def _labels(columns: dict[str, np.ndarray], i: int) -> dict:
         "guide_action": columns["guide_action"][i],
         "is_labelled": columns["is_labelled"][i].item(),
     }
-    for name in ("speed_labels", "place_labels"):
-        if name in columns:
-            labels[name] = columns[name][i]
+    if "speed_labels" in columns:
+        labels["speed_labels"] = columns["speed_labels"][i]
     return labels
 
 

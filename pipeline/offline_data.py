@@ -20,9 +20,9 @@ import numpy as np
 import pyarrow as pa
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from pipeline.dataset import Frame, episode_columns, pad_place_labels, pad_speed_labels
+from pipeline.dataset import Frame, episode_columns, pad_speed_labels
 from pipeline.writer import SUMMARIES
-from scenarios.base import ROAD_USER_POSITION_SCALE, STATE_FIELDS
+from scenarios.base import STATE_FIELDS
 from scenarios.state import EGO_SCALES, object_state, policy_state
 
 OBSERVATIONS = ("frames", "objects")
@@ -60,11 +60,7 @@ class Transitions:
     speed_labels: np.ndarray | None = None
     """(N, ``SPEED_LABELS``, 2) float32 the guide's counterfactual labels of s_t: rows of (ego
     speed [m/s], its action at that speed), speed -1 in empty rows (None - a dataset without
-    them). Behaviour cloning turns them into states of their own (:func:`with_counterfactuals`)."""
-    place_labels: np.ndarray | None = None
-    """(N, ``PLACE_LABELS``, 4) float32 the guide's counterfactual labels of s_t at other places:
-    rows of (shift along the route [m], the ego's displacement x, y [m], its action there),
-    shift 0 in empty rows (None - a dataset without them)."""
+    them). Behaviour cloning turns them into states of their own (:func:`with_speed_labels`)."""
 
     def __len__(self) -> int:
         return len(self.action)
@@ -85,94 +81,51 @@ class Transitions:
 
 
 def concatenate(parts: list[Transitions]) -> Transitions:
-    """The rows of ``parts``, one after another (counterfactual labels empty where a part has
-    none)."""
+    """The rows of ``parts``, one after another (speed labels empty where a part has none)."""
     columns = {
         f.name: np.concatenate([getattr(p, f.name) for p in parts])
         for f in fields(Transitions)
-        if f.name not in COUNTERFACTUALS
+        if f.name != "speed_labels"
     }
-    for name, pad in COUNTERFACTUALS.items():
-        if any(getattr(p, name) is not None for p in parts):
-            columns[name] = np.concatenate([_labels_of(p, name, pad) for p in parts])
+    if any(p.speed_labels is not None for p in parts):
+        columns["speed_labels"] = np.concatenate([_speed_labels_of(p) for p in parts])
     return Transitions(**columns)
 
 
-COUNTERFACTUALS = {"speed_labels": pad_speed_labels, "place_labels": pad_place_labels}
-"""The counterfactual label columns, with the function that gives a step's empty block."""
+def _speed_labels_of(part: Transitions) -> np.ndarray:
+    return part.speed_labels if part.speed_labels is not None else _no_speed_labels(len(part))
 
 
-def _labels_of(part: Transitions, name: str, pad) -> np.ndarray:
-    labels = getattr(part, name)
-    return labels if labels is not None else _empty(pad, len(part))
-
-
-def _empty(pad, n: int) -> np.ndarray:
-    empty = pad(None)
+def _no_speed_labels(n: int) -> np.ndarray:
+    empty = pad_speed_labels(None)
     return np.broadcast_to(empty, (n, *empty.shape)).copy()
 
 
-def with_counterfactuals(data: Transitions) -> Transitions:
-    """``data``'s labelled steps, then one labelled state more per counterfactual label, each
-    labelled with the guide's action there: per speed label the same object-level state with
-    the ego's speed replaced, per place label the state with the ego moved (its distance along
-    the route changed, every road user's offset from it shifted back by the displacement). Steps
-    of pixel states, or without such labels, come back as they are (a frame's speed is in its
-    motion, its place in every pixel, not in a number to replace)."""
+def with_speed_labels(data: Transitions) -> Transitions:
+    """``data``'s labelled steps, then one labelled state more per counterfactual speed label:
+    the same object-level state with the ego's speed replaced, labelled with the guide's action
+    at that speed. Steps of pixel states, or without speed labels, come back as they are (a
+    frame's speed is in its motion, not in a number to replace)."""
     labelled = data.select(data.is_labelled.astype(bool))
-    if labelled.state.ndim != 3:
+    if labelled.speed_labels is None or labelled.state.ndim != 3:
         return labelled
-    extras = [_at_other_speeds(labelled), _at_other_places(labelled)]
-    extras = [extra for extra in extras if extra is not None]
-    return concatenate([labelled, *extras]) if extras else labelled
-
-
-def _relabelled(labelled: Transitions, rows, state, actions) -> Transitions:
-    n = len(rows)
+    rows, slots = np.nonzero(labelled.speed_labels[:, :, 0] >= 0)
+    if not len(rows):
+        return labelled
     extra = labelled.select(rows)
-    return replace(
+    speeds = labelled.speed_labels[rows, slots, 0]
+    column = list(EGO_SCALES).index("speed")
+    state = extra.state.copy()
+    state[:, 0, column] = speeds / EGO_SCALES["speed"]
+    actions = labelled.speed_labels[rows, slots, 1:].astype(np.float32)
+    extra = replace(
         extra,
         state=state,
         next_state=state,
         guide_action=actions,
-        speed_labels=None if extra.speed_labels is None else _empty(pad_speed_labels, n),
-        place_labels=None if extra.place_labels is None else _empty(pad_place_labels, n),
+        speed_labels=_no_speed_labels(len(rows)),
     )
-
-
-def _at_other_speeds(labelled: Transitions) -> Transitions | None:
-    if labelled.speed_labels is None:
-        return None
-    rows, slots = np.nonzero(labelled.speed_labels[:, :, 0] >= 0)
-    if not len(rows):
-        return None
-    state = labelled.state[rows].copy()
-    state[:, 0, list(EGO_SCALES).index("speed")] = (
-        labelled.speed_labels[rows, slots, 0] / EGO_SCALES["speed"]
-    )
-    actions = labelled.speed_labels[rows, slots, 1:].astype(np.float32)
-    return _relabelled(labelled, rows, state, actions)
-
-
-def _at_other_places(labelled: Transitions) -> Transitions | None:
-    if labelled.place_labels is None:
-        return None
-    rows, slots = np.nonzero(labelled.place_labels[:, :, 0] != 0)
-    if not len(rows):
-        return None
-    labels = labelled.place_labels[rows, slots]
-    state = labelled.state[rows].copy()
-    distance = list(EGO_SCALES).index("distance")
-    state[:, 0, distance] = np.maximum(
-        state[:, 0, distance] + labels[:, 0] / EGO_SCALES["distance"], 0.0
-    )
-    users = state[:, 1:]
-    present = users[..., -1] >= 0
-    users[..., :2] -= np.where(
-        present[..., None], labels[:, None, 1:3] / ROAD_USER_POSITION_SCALE, 0.0
-    )
-    actions = labels[:, 3:].astype(np.float32)
-    return _relabelled(labelled, rows, state, actions)
+    return concatenate([labelled, extra])
 
 
 def shaped_reward(transitions: Transitions, penalty: float) -> np.ndarray:
@@ -236,7 +189,6 @@ def load_transitions(
         guide_action=optional("complementary_info.guide_action"),
         is_labelled=optional("complementary_info.is_labelled"),
         speed_labels=optional("complementary_info.speed_labels"),
-        place_labels=optional("complementary_info.place_labels"),
     )
 
 
@@ -249,7 +201,6 @@ STEP_COLUMNS = (
     "guide_action",
     "is_labelled",
     "speed_labels",
-    "place_labels",
 )
 
 
@@ -282,7 +233,6 @@ def assemble(
     guide_action=None,
     is_labelled=None,
     speed_labels=None,
-    place_labels=None,
 ) -> Transitions:
     """Transitions from per-step columns ordered by episode, then step. ``views``: the RGB
     frames (frames; stacked here with their predecessors) or the object states (objects).
@@ -313,7 +263,6 @@ def assemble(
         .astype(bool),
         episode_index=np.asarray(episode, np.int64),
         speed_labels=None if speed_labels is None else np.asarray(speed_labels, np.float32),
-        place_labels=None if place_labels is None else np.asarray(place_labels, np.float32),
     )
 
 

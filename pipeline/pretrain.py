@@ -24,12 +24,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from pipeline.cli import one_line_errors
-from pipeline.offline_data import (
-    Transitions,
-    demonstrations,
-    split_episodes,
-    with_counterfactuals,
-)
+from pipeline.offline_data import Transitions, demonstrations, split_episodes, with_speed_labels
 from pipeline.policy_eval import evaluate_policy, metrics
 from pipeline.protocol import evaluation_seeds, frame_options, policy_options, scenario_of_task
 from policies.augment import random_shift
@@ -82,10 +77,10 @@ class PretrainConfig:
     paper: with 20 demonstrations the actor otherwise memorises exact pixel positions."""
     keep_best: bool = True
     """Save the weights of the lowest validation loss seen (early stopping), not the last ones."""
-    counterfactual_labels: bool = True
-    """Also clone the guide's counterfactual labels of the training episodes (at other speeds
-    and places of the ego), each as a state of its own (``with_counterfactuals`` of
-    ``pipeline.offline_data``; the object-level actor, on datasets that have them)."""
+    speed_labels: bool = True
+    """Also clone the guide's counterfactual speed labels of the training episodes, each as a
+    state of its own (``pipeline.offline_data.with_speed_labels``; the object-level actor, on
+    datasets that have them)."""
 
 
 def bc_loss(actor: torch.nn.Module, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -121,8 +116,8 @@ def pretrain(config: PretrainConfig) -> dict:
     transitions, scenario = load_demonstrations(root, observation)
     train, val = split_episodes(transitions, config.validation_fraction, config.seed)
     frames = len(train)
-    if config.counterfactual_labels:
-        train = with_counterfactuals(train)
+    if config.speed_labels:
+        train = with_speed_labels(train)
     actor = make_actor(
         PolicyConfig(
             kind=config.policy,
@@ -150,7 +145,7 @@ def pretrain(config: PretrainConfig) -> dict:
         "seed": config.seed,
         "dataset": str(root),
         "train_frames": frames,
-        "counterfactual_states": len(train) - frames,
+        "speed_label_states": len(train) - frames,
         "validation_frames": len(val),
         "train_episodes": int(len(np.unique(train.episode_index))),
         "steps": config.steps,
@@ -276,7 +271,7 @@ def main() -> None:
     result = pretrain(config)
     line = (
         f"{config.policy} behaviour cloning on {result['train_frames']} frames"
-        + (f" and {n} counterfactual states" if (n := result["counterfactual_states"]) else "")
+        + (f" and {n} speed-label states" if (n := result["speed_label_states"]) else "")
         + ": "
         f"validation loss {result['kept_validation_loss']:.4f}, held-out variance explained "
         f"{_fraction(result['validation_explained_variance'])}"

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from pipeline.offline_data import Transitions, concatenate, with_counterfactuals
+from pipeline.offline_data import Transitions, concatenate, with_speed_labels
 from pipeline.pretrain import BC_LR, bc_step
 from policies.networks import make_actor
 
@@ -58,13 +58,13 @@ class RefitConfig:
 class LabelStore:
     """The labelled states a refit clones: the demonstrations, then each labelled step of the
     run (the guide's takeovers; with ``label_every_step``, every guided step), each with the
-    states of its counterfactual labels (``with_counterfactuals``)."""
+    states of its counterfactual speed labels (``with_speed_labels``)."""
 
     def __init__(self) -> None:
         self._parts: list[Transitions] = []
 
     def add(self, data: Transitions) -> None:
-        labelled = with_counterfactuals(data)
+        labelled = with_speed_labels(data)
         if len(labelled):
             self._parts.append(labelled)
 

@@ -194,7 +194,6 @@ def _frame(obs, executed, proposed, reward, terminated, decision, info) -> Frame
         guide_action=np.asarray(label, np.float32).reshape(1),
         is_labelled=bool(decision.takeover or decision.label is not None),
         speed_labels=decision.speed_labels,
-        place_labels=decision.place_labels,
     )
 
 

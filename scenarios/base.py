@@ -85,8 +85,6 @@ class EgoCommand(ActionType):
 
 ROAD_USER_ROWS = 16
 """Rows of ``observation["objects"]``: the nearest road users the frame shows (more are dropped)."""
-ROAD_USER_POSITION_SCALE = 40.0
-"""Metres per unit of a road user's ``dx`` and ``dy``."""
 ROAD_USER_FIELDS = ("dx", "dy", "vx", "vy", "kind")
 """Columns of ``observation["objects"]`` (float32), per road user the camera frame shows:
 
@@ -448,7 +446,7 @@ class DrivingScenario(AbstractEnv):
         for user in self._other_road_users():
             if not self.camera_shows(user):
                 continue
-            offset = (user.position - ego.position) / ROAD_USER_POSITION_SCALE
+            offset = (user.position - ego.position) / 40.0
             velocity = user.speed * np.array([np.cos(user.heading), np.sin(user.heading)]) / 10.0
             rows.append([*offset, *velocity, float(isinstance(user, Pedestrian))])
         rows.sort(key=lambda row: row[0] ** 2 + row[1] ** 2)

@@ -269,10 +269,9 @@ class LeftTurnExpert:
         cruise = np.clip(0.6 * (self.cruise_speed - v), -1.0, 1.0)
         return np.where(hold, value, np.where(stops, tracked, cruise))
 
-    def _rollouts(self, env, profiles, speeds: np.ndarray, starts: np.ndarray | None = None):
+    def _rollouts(self, env, profiles, speeds: np.ndarray):
         """Ego positions (P, T, 2), headings (P, T) and first pedals (P,) for speed profiles
-        driven along the route, each from its speed in ``speeds`` (P,) and its place ``starts``
-        (P,) [m along the route] (default - the ego's).
+        driven from the ego's place, each from its speed in ``speeds`` (P,).
 
         A profile is ``("track", stop_s)`` (cruise, stopping at ``stop_s`` if given) or
         ``("hold", pedal)`` (a constant pedal).
@@ -280,7 +279,7 @@ class LeftTurnExpert:
         ego = env.vehicle
         along, points, _ = self._route_geometry(env)
         n = len(profiles)
-        s = np.full(n, self._ego_progress(env)) if starts is None else np.array(starts, float)
+        s = np.full(n, self._ego_progress(env))
         v = np.asarray(speeds, float).copy()
         xs = np.empty((n, len(self.times)))
         first = np.zeros(n)
@@ -355,17 +354,14 @@ class LeftTurnExpert:
         return futures
 
     def clearances(
-        self, env, ego_xy, ego_heading, predictions=None, starts=None
+        self, env, ego_xy, ego_heading, predictions=None
     ) -> tuple[np.ndarray, np.ndarray]:
         """Smallest normalised separation per ego rollout from cars and from pedestrians
-        (``predictions`` - :meth:`_predictions`' of this step, made here if not given;
-        ``starts`` - each rollout's starting (x, y, heading) (P, 3), default the ego's pose).
+        (``predictions`` - :meth:`_predictions`' of this step, made here if not given).
 
         Above 1 the footprints (inflated by the margins) stay apart over the whole horizon.
         """
         ego = env.vehicle
-        if starts is None:
-            starts = np.tile([*ego.position, ego.heading], (len(ego_xy), 1))
         if predictions is None:
             predictions = self._predictions(env)
         others_xy, others_heading, extents, is_pedestrian = predictions
@@ -381,13 +377,12 @@ class LeftTurnExpert:
         hy = ego.WIDTH / 2 + extents[None, :, None, 0] * sin_p + extents[None, :, None, 1] * cos_p
         q = np.sqrt((dx / hx) ** 2 + (dy / hy) ** 2).min(axis=2)  # (P, N)
         # Cars closing on the ego from behind, going its way, are theirs to keep clear of it.
-        forward = np.stack([np.cos(starts[:, 2]), np.sin(starts[:, 2])], -1)  # (P, 2)
-        rel0 = others_xy[None, :, 0] - starts[:, None, :2]  # (P, N, 2)
-        behind = np.einsum("pnk,pk->pn", rel0, forward) < 0
-        left = np.stack([-forward[:, 1], forward[:, 0]], -1)
-        near_lane = np.abs(np.einsum("pnk,pk->pn", rel0, left)) < 6.0
-        same_way = np.cos(others_heading[None, :, 0] - starts[:, 2:3]) > 0.5
-        q = np.where(behind & near_lane & same_way & ~is_pedestrian[None], np.inf, q)
+        forward = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+        rel0 = others_xy[:, 0] - ego.position
+        behind = rel0 @ forward < 0
+        near_lane = np.abs(rel0 @ np.array([-forward[1], forward[0]])) < 6.0
+        same_way = np.cos(others_heading[:, 0] - ego.heading) > 0.5
+        q = np.where((behind & near_lane & same_way & ~is_pedestrian)[None], np.inf, q)
         vehicles = np.where(is_pedestrian[None], np.inf, q).min(axis=1)
         pedestrians = np.where(is_pedestrian[None], q, np.inf).min(axis=1)
         return vehicles, pedestrians
@@ -410,10 +405,10 @@ class LeftTurnExpert:
             best = stop if best is None else min(best, stop)
         return best
 
-    def _profiles(self, env, s: float) -> list[tuple]:
-        """The speed profiles to try from place ``s`` on the ego's route [m], in order of
-        preference."""
+    def _profiles(self, env) -> list[tuple]:
+        """The speed profiles to try from the ego's place on its route, in order of preference."""
         _, _, stops = self._route_geometry(env)
+        s = self._ego_progress(env)
         leader = self._leader_stop(env, s)
         lines = [None] + sorted((v for k, v in stops.items() if "box" not in k), reverse=True)
         if leader is not None:
@@ -426,80 +421,42 @@ class LeftTurnExpert:
         ]
         return profiles + [("hold", -1.0), ("hold", 1.0), ("hold", 0.5)]
 
-    def _decide(self, env, predictions, starts, speeds) -> tuple[np.ndarray, np.ndarray]:
-        """The pedal of each case - the ego at place ``starts`` (K,) [m along its route] at
-        speed ``speeds`` (K,) - and whether its *go* profile was clear (K,): every profile of
-        every case rolled out at once."""
-        along, points, _ = self._route_geometry(env)
-        ego = env.vehicle
-        plans = {s: self._profiles(env, s) for s in map(float, np.unique(starts))}
-        cases = [plans[float(s)] for s in starts]
-        case = np.repeat(np.arange(len(cases)), [len(c) for c in cases])
-        profiles = [p for c in cases for p in c]
-        xy, heading, first = self._rollouts(env, profiles, speeds[case], starts[case])
-        # a moved ego keeps its offset from the route: moved by the route's own displacement
-        here = self._ego_progress(env)
-        at = np.stack([np.interp(starts, along, points[:, i]) for i in range(3)], -1)  # (K, 3)
-        now = np.array([np.interp(here, along, points[:, i]) for i in range(3)])
-        poses = np.array([*ego.position, ego.heading]) + (at - now)
-        cars, pedestrians = self.clearances(env, xy, heading, predictions, poses[case])
-        pedals, clear = np.zeros(len(cases), np.float32), np.zeros(len(cases), bool)
-        for i, options in enumerate(cases):
-            rows = np.flatnonzero(case == i)
-            car, walker, pedal = cars[rows], pedestrians[rows], first[rows]
-            safe = np.flatnonzero((car > 1.0) & (walker > 1.0))
-            clear[i] = options[0] == ("track", None) and 0 in safe
+    def _decide(self, env, profiles, predictions, speeds) -> tuple[np.ndarray, np.ndarray]:
+        """The pedal at each ego speed in ``speeds`` (K,), and whether the *go* profile was
+        clear at it (K,): every profile rolled out from every speed at once."""
+        n, k = len(profiles), len(speeds)
+        xy, heading, first = self._rollouts(env, profiles * k, np.repeat(speeds, n))
+        cars, pedestrians = self.clearances(env, xy, heading, predictions)
+        cars, pedestrians, first = (a.reshape(k, n) for a in (cars, pedestrians, first))
+        pedals, clear = np.zeros(k, np.float32), np.zeros(k, bool)
+        for i in range(k):
+            safe = np.flatnonzero((cars[i] > 1.0) & (pedestrians[i] > 1.0))
+            clear[i] = profiles[0] == ("track", None) and 0 in safe
             if len(safe):
                 index = int(safe[0])
             else:  # nothing is clear of everyone: never risk a pedestrian, then best effort
-                spare_pedestrians = walker > 1.0
-                score = np.where(spare_pedestrians, car, -np.inf)
-                index = int(np.argmax(score) if spare_pedestrians.any() else np.argmax(walker))
-            pedals[i] = pedal[index]
+                spare_pedestrians = pedestrians[i] > 1.0
+                score = np.where(spare_pedestrians, cars[i], -np.inf)
+                index = int(
+                    np.argmax(score) if spare_pedestrians.any() else np.argmax(pedestrians[i])
+                )
+            pedals[i] = first[i, index]
         return pedals, clear
 
     def __call__(self, env) -> np.ndarray:
-        return self.counterfactuals(env)[0]
+        return self.act_at_speeds(env, ())[0]
 
     def act_at_speeds(self, env, speeds) -> tuple[np.ndarray, np.ndarray]:
         """The expert's action (1,) and (K,) the pedal it would apply in this very scene had
-        the ego been driving at each of ``speeds`` [m/s] instead (:meth:`counterfactuals`)."""
-        action, pedals, _, _ = self.counterfactuals(env, speeds, ())
-        return action, pedals
-
-    def counterfactuals(
-        self, env, speeds=(), shifts=()
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The expert's action (1,); (K,) the pedal it would apply in this very scene had the
-        ego been driving at each of ``speeds`` [m/s]; (M,) the pedal had the ego been
-        ``shifts`` [m] further along its route at its own speed, knowing the same road users,
-        and (M, 2) each such place's displacement from the ego [m, world axes]. Labels a script
-        can give and a person cannot. A shift that leaves the route or puts the ego onto a
-        known road user (centres closer than its half length and their half width) gets a NaN
-        pedal. One plan serves all: the others' predictions do not depend on the ego and are
-        made once, every case's rollouts at once. Sets ``crossing_clear`` for the ego's own
-        speed and place, as a call does."""
+        the ego been driving at each of ``speeds`` [m/s] instead: counterfactual labels, which a
+        script can give and a person cannot. One plan serves all: the others' predictions do
+        not depend on the ego and are made once, the rollouts from every speed at once. Sets
+        ``crossing_clear`` for the ego's own speed, as a call does."""
         env = _unwrap(env)
-        along, points, _ = self._route_geometry(env)
-        here = self._ego_progress(env)
-        speeds = np.asarray(speeds, float).reshape(-1)
-        shifts = np.asarray(shifts, float).reshape(-1)
-        places = here + shifts
-        now = np.array([np.interp(here, along, points[:, i]) for i in range(2)])
-        moved = np.stack([np.interp(places, along, points[:, i]) for i in range(2)], -1) - now
-        valid = (places >= 0.0) & (places <= along[-1])
-        cars, walkers = self.known(env)
-        for user in cars + walkers:
-            reach = env.vehicle.LENGTH / 2 + user.WIDTH / 2
-            valid &= np.linalg.norm(env.vehicle.position + moved - user.position, axis=1) >= reach
-        ego_speed = env.vehicle.speed
-        case_speeds = np.concatenate([[ego_speed], speeds, np.full(int(valid.sum()), ego_speed)])
-        starts = np.concatenate([np.full(1 + len(speeds), here), places[valid]])
-        pedals, clear = self._decide(env, self._predictions(env), starts, case_speeds)
+        everyone = np.concatenate([[env.vehicle.speed], np.asarray(speeds, float)])
+        pedals, clear = self._decide(env, self._profiles(env), self._predictions(env), everyone)
         self.crossing_clear = bool(clear[0])
-        at_places = np.full(len(shifts), np.nan, np.float32)
-        at_places[valid] = pedals[1 + len(speeds) :]
-        return pedals[:1], pedals[1 : 1 + len(speeds)], at_places, moved.astype(np.float32)
+        return pedals[:1], pedals[1:]
 
 
 def _route_of(vehicle) -> list:
