@@ -16,14 +16,16 @@ import shutil
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-import datasets
 from guides.base import SPEED_LABELS
 from pipeline.faults import kill_point
 from scenarios.base import ROAD_USER_FIELDS, ROAD_USER_ROWS, STATE_FIELDS
+
+if TYPE_CHECKING:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 # lerobot's statistics histogram booleans: a RuntimeWarning per saved episode, for nothing.
 warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
@@ -180,9 +182,18 @@ def _backup_meta(root: Path) -> None:
     tmp.replace(backup / "files.json")
 
 
+def _lerobot_dataset() -> type[LeRobotDataset]:
+    """lerobot's dataset class, imported on first use: the import takes seconds, and the stages
+    that read no dataset (a test, a probe) never pay it."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset
+
+
 def _load_or_repair(root: Path, repo_id: str) -> LeRobotDataset:
     """Load the dataset; if an episode write was cut off, restore the last good state first:
     its metadata, and no parquet file it did not list."""
+    LeRobotDataset = _lerobot_dataset()  # noqa: N806 - the class under its own name
     try:
         return LeRobotDataset(repo_id, root=root)
     except Exception:  # noqa: BLE001 - any unreadable state is repaired from the backup
@@ -296,6 +307,9 @@ def append_episodes(
 ) -> None:
     """Append whole episodes with lerobot's writer in one reopen; the disk is backed up before
     and after, so a write cut off anywhere is undone by the next :func:`open_dataset`."""
+    import datasets
+
+    LeRobotDataset = _lerobot_dataset()  # noqa: N806 - the class under its own name
     root = Path(root)
     if (root / "meta" / "info.json").exists():
         _backup_meta(root)

@@ -18,7 +18,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow as pa
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.dataset import Frame, episode_columns, pad_speed_labels
 from pipeline.writer import SUMMARIES
@@ -156,6 +155,8 @@ def load_transitions(
     root = Path(root)
     if not (root / "meta" / "info.json").exists():
         raise FileNotFoundError(f"{root} is not a LeRobot dataset (no meta/info.json)")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset  # seconds to import: on first use
+
     dataset = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
     if "complementary_info.is_intervention" not in dataset.meta.features:
         raise ValueError(f"{root} was not recorded by pta-rlhg: no intervention flags")

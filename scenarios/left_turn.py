@@ -20,6 +20,7 @@ from highway_env.road.regulation import RegulatedRoad
 
 from scenarios.base import DrivingScenario, Outcome
 from scenarios.config import CameraConfig
+from scenarios.lane_search import LaneSearchNetwork, NeighbourSearchRoad
 from scenarios.vehicles import AggressiveCar, PedalEgo, Pedestrian
 
 EGO_ROUTE = (("o0", "ir0", 0), ("ir0", "il1", 0), ("il1", "o1", 0))
@@ -58,8 +59,9 @@ class LeftTurnTraffic:
     """Walking speed [m/s]."""
 
 
-class LeftTurnRoad(RegulatedRoad):
-    """highway-env's regulated road, except that nobody yields to the ego, plus pedestrians."""
+class LeftTurnRoad(NeighbourSearchRoad, RegulatedRoad):
+    """highway-env's regulated road, except that nobody yields to the ego, plus pedestrians
+    (lane searches: ``scenarios.lane_search``)."""
 
     def __init__(self, *args, ego_getter=None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -138,7 +140,7 @@ class LeftTurnEnv(DrivingScenario):
         t = self.traffic
         IntersectionEnv._make_road(self)  # highway-env's 4-way intersection geometry
         self.road = LeftTurnRoad(
-            network=self.road.network,
+            network=LaneSearchNetwork.of(self.road.network),
             np_random=self.np_random,
             ego_getter=lambda: self.vehicle,
         )

@@ -14,11 +14,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from highway_env.road.road import Road, RoadNetwork
+from highway_env.road.road import RoadNetwork
 from highway_env.utils import wrap_to_pi
 
 from scenarios.base import DrivingScenario, Outcome
 from scenarios.config import CameraConfig
+from scenarios.lane_search import LaneSearchNetwork, NeighbourSearchRoad
 from scenarios.vehicles import Car, SteeredEgo, Truck
 
 
@@ -78,7 +79,9 @@ class OvertakeEnv(DrivingScenario):
         network = RoadNetwork.straight_road_network(
             self.LANES, length=t.ego_start_x + t.route_length + 300.0, speed_limit=30.0
         )
-        self.road = Road(network=network, np_random=self.np_random)
+        self.road = NeighbourSearchRoad(
+            network=LaneSearchNetwork.of(network), np_random=self.np_random
+        )
         rng = self.np_random
         x0 = t.ego_start_x
         ego_lane = self.road.network.get_lane(("0", "1", self._lane_index(1)))
