@@ -50,46 +50,51 @@ expert-demo: install
 drive: install
 	$(PY) -m scenarios.drive --scenario=$(SCENARIO) --driver=$(DRIVER) --episodes=$(EPISODES) --seed=$(SEED)
 
-## Record guided episodes into a LeRobot dataset (appends if it exists):
-## make record SCENARIO=overtake GUIDE=surrogate EPISODES=20 DATASET=datasets/overtake-demos
+## Record guided episodes into a LeRobot dataset (appends if it exists); EPISODES left out: the
+## scenario recipe's count (20 on overtake, 100 on the left turn), with its training traffic:
+## make record SCENARIO=overtake GUIDE=surrogate DATASET=datasets/overtake-demos
 GUIDE ?= surrogate
 DATASET ?= datasets/$(SCENARIO)-demos
+given = $(filter command line environment,$(origin $(1)))
 record: install
-	$(PY) -m pipeline.record --scenario=$(SCENARIO) --guide=$(GUIDE) --episodes=$(EPISODES) --dataset=$(DATASET) --seed=$(SEED) --realtime_factor=$(REALTIME)
+	$(PY) -m pipeline.record --scenario=$(SCENARIO) --guide=$(GUIDE) --dataset=$(DATASET) --seed=$(SEED) --realtime_factor=$(REALTIME) \
+		$(if $(call given,EPISODES),--episodes=$(EPISODES))
 
 ## Summarise an MCAP recording log: make mcap-summary LOG=datasets/overtake-demos/logs/<run>.mcap
 mcap-summary: install
 	$(PY) -m pipeline.mcap_log $(LOG)
 
-## Behaviour cloning (POLICY=pta: TEBC, POLICY=cnn: BC, POLICY=objects: the object-level actor):
-## make pretrain DATASET=datasets/overtake-demos POLICY=pta OUT=outputs/overtake/pta-bc [STEPS=4000]
-POLICY ?= pta
-STEPS ?= 4000
-OUT ?= outputs/$(SCENARIO)/$(POLICY)-bc
+## Behaviour cloning of the paper's TEBC (POLICY=tebc, the default) or BC (POLICY=bc) with the
+## dataset's scenario recipe (both scenarios: the object-level actors), or of one actor kind
+## (POLICY=pta|cnn|objects|pooled); STEPS left out: the recipe's 4000:
+## make pretrain DATASET=datasets/overtake-demos OUT=outputs/overtake/tebc
+POLICY ?= tebc
+OUT ?= outputs/$(SCENARIO)/$(POLICY)
 pretrain: install
-	$(PY) -m pipeline.pretrain --dataset=$(DATASET) --policy=$(POLICY) --out=$(OUT) --steps=$(STEPS) --seed=$(SEED) --device=$(DEVICE)
+	$(PY) -m pipeline.pretrain --dataset=$(DATASET) --policy=$(POLICY) --out=$(OUT) --seed=$(SEED) --device=$(DEVICE) \
+		$(if $(call given,STEPS),--steps=$(STEPS))
 
 ## Online fine-tuning. DEMOS: the demonstrations the method preloads (read only); the run's
 ## episodes go to a dataset of its own (DATASET, default datasets/<scenario>-<method>-s<seed>;
 ## a dataset holding demonstrations is refused unless APPEND_TO_DEMOS=1). RESUME=1 continues:
-## make finetune SCENARIO=overtake METHOD=pta-rlhg INIT=outputs/overtake/pta-bc DEMOS=datasets/overtake-demos EPISODES=500 SEED=0
+## make finetune SCENARIO=overtake METHOD=pta-rlhg INIT=outputs/overtake/tebc DEMOS=datasets/overtake-demos EPISODES=500 SEED=0
 METHOD ?= pta-rlhg
 INIT ?=
 RESUME ?= 0
 DEMOS ?= datasets/$(SCENARIO)-demos
 APPEND_TO_DEMOS ?= 0
-## OBSERVATION=objects fine-tunes the object-level actor (INIT from POLICY=objects).
-OBSERVATION ?= frames
+## The scenario's recipe (pipeline/recipes.py) sets the rest; OBSERVATION=frames fine-tunes the
+## pixel actor instead of the object-level one (INIT from POLICY=pta or cnn).
 FT_EPISODES ?= $(if $(filter command line,$(origin EPISODES)),$(EPISODES),500)
 finetune: install
-	$(PY) -m pipeline.finetune --scenario=$(SCENARIO) --method=$(METHOD) --observation=$(OBSERVATION) $(if $(INIT),--init=$(INIT)) \
+	$(PY) -m pipeline.finetune --scenario=$(SCENARIO) --method=$(METHOD) $(if $(OBSERVATION),--observation=$(OBSERVATION)) $(if $(INIT),--init=$(INIT)) \
 		$(if $(filter command line,$(origin DATASET)),--dataset=$(DATASET)) --demonstrations=$(DEMOS) \
 		--episodes=$(FT_EPISODES) --seed=$(SEED) --guide=$(GUIDE) --realtime_factor=$(REALTIME) --device=$(DEVICE) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/$(SCENARIO)/$(METHOD)-s$(SEED)) \
 		$(if $(filter 1 true yes,$(RESUME)),--resume=true) $(if $(filter 1 true yes,$(APPEND_TO_DEMOS)),--append_to_demos=true)
 
 ## The paper's test protocol (no guidance, density 0.6-0.8, blind spot, disjoint seeds):
-## make evaluate CHECKPOINT=outputs/overtake/pta-bc EPISODES=50 SEEDS=3 OUT=outputs/eval/overtake-pta-bc
+## make evaluate CHECKPOINT=outputs/overtake/tebc EPISODES=50 SEEDS=3 OUT=outputs/eval/overtake-pta-bc
 ## VIDEOS=n also films the first n failed and first n successful test episodes into OUT/videos/.
 SEEDS ?= 3
 BLIND_SPOT ?= road_users
@@ -107,7 +112,7 @@ visualize: install
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/videos/$(notdir $(DATASET)))
 
 ## Share a dataset or a checkpoint on the Hugging Face Hub, or bring a dataset into datasets/:
-## make push DATASET=datasets/overtake-demos REPO_ID=user/name   make push CHECKPOINT=outputs/overtake/pta-bc REPO_ID=user/name
+## make push DATASET=datasets/overtake-demos REPO_ID=user/name   make push CHECKPOINT=outputs/overtake/tebc REPO_ID=user/name
 ## make pull REPO_ID=user/name DATASET=datasets/name
 CHECKPOINT ?=
 push: install

@@ -4,13 +4,16 @@
     RAY_ADDRESS=ray://head:10001 python -m evaluation.study --profile=paper   # a cluster
 
 Trials, per scenario: record the demonstrations (the surrogate human, a scripted stand-in) ->
-behaviour cloning of BC (CNN) and TEBC (PTA) -> fine-tuning of each RL method x seed (each run
-appends its episodes to its own dataset; RLfD preloads the demonstrations) -> the test protocol
-on every policy -> the report. Each trial is one stage's own command (``python -m pipeline...``)
-run in a subprocess by a Ray task that holds one CPU; the stage writes ``trial.json`` into its
-folder when it has finished, and a rerun skips every trial that has one. An interrupted
-fine-tuning run continues from its last checkpoint (``--resume=true``); an interrupted recording
-or behaviour cloning starts again from nothing (they take seconds to minutes).
+behaviour cloning of BC and TEBC -> fine-tuning of each RL method x seed (each run appends its
+episodes to its own dataset; RLfD preloads the demonstrations) -> the test protocol on every
+policy -> the report. Each trial is one stage's own command (``python -m pipeline...``) run in a
+subprocess by a Ray task that holds one CPU. A stage takes its scenario's recipe
+(``pipeline.recipes``) as its defaults, so the study passes it only paths, seeds and budgets:
+``make pretrain`` and ``make finetune`` with the same paths train what the study trains. The
+stage writes ``trial.json`` into its folder when it has finished, and a rerun skips every trial
+that has one. An interrupted fine-tuning run continues from its last checkpoint
+(``--resume=true``); an interrupted recording or behaviour cloning starts again from nothing
+(they take seconds to minutes).
 
 On a cluster every node needs the project installed at the same path and ``--root`` and
 ``--datasets`` on a filesystem they share.
@@ -32,86 +35,35 @@ import draccus
 
 from evaluation.report import ReportConfig, report, table_markdown
 from pipeline.cli import one_line_errors
-from pipeline.finetune import METHODS, OBJECT_KIND, FinetuneConfig
 from pipeline.protocol import TEST_BLIND_SPOT
+from pipeline.recipes import BASELINES, METHODS, RECIPES, recipe
 from pipeline.writer import journal_dir
 from scenarios.config import BLIND_SPOT_MODES
-
-PRETRAINED_BY = {"pta-rlhg": "tebc", "pta-rl": "tebc", "pa-rlhg": "bc"}
-"""Which behaviour-cloned actor a pretrained method starts from."""
-BC_POLICIES = {"bc": "cnn", "tebc": "pta"}
-
-
-LEFT_TURN_RECIPE = (
-    "--surrogate.label_every_step=true",
-    "--surrogate.danger_only=true",
-    "--refit.steps=4000",
-    "--refit.final_steps=12000",
-    "--refit.final_scratch=true",
-    "--unguided_episodes=0",
-)
-"""The guided fine-tuning on the left turn: the surrogate takes over only in danger and labels
-every step (also at other ego speeds, its left-turn default ``speed_offsets``), so the agent
-drives into its own mistakes, labelled; three times a run (``Profile.refits_per_run``: every 50
-episodes of the demo's 150) the actor is cloned again on every label and, if it was pretrained,
-the demonstrations (DAgger's fit), from its current weights for 4000 steps, the last time,
-after the last guided episode, afresh for 12000 (the actor the run delivers); no unguided
-tail, and (``Profile.finetune_options``, every method on the left turn) one TD3 update per ten
-steps: neither changed anything measurable here (docs/experiments.md, sessions 18-22)."""
-
-
-DEMONSTRATIONS = {"overtake": 20, "left_turn": 100}
-"""Demonstration episodes recorded per scenario, in every profile. Overtaking's 20 (under three
-minutes of driving, about 38 steps at 5 Hz each) clone to a TEBC at about 95% that the guide's
-takeovers have something to correct; 100 clone to about 98%, leaving fine-tuning nothing to
-show. The left turn's clone needs its 100 (docs/experiments.md, sessions 12 and 26)."""
 
 
 @dataclass(frozen=True)
 class Profile:
-    bc_steps: int
-    """Behaviour-cloning gradient steps (batch 128)."""
+    """A study's budget: what runs and how much. What each stage trains with is its scenario's
+    recipe (``pipeline.recipes``), which the stages apply themselves."""
+
     episodes: int
-    """Fine-tuning episodes per run (the last 20%, or 100 of 500, unguided)."""
+    """Fine-tuning episodes per run."""
     seeds: tuple[int, ...]
     """Training seeds of every RL method."""
     test_episodes: int
     """Test episodes per evaluation seed."""
     test_seeds: int
     """Evaluation seeds per policy."""
-    demos: dict[str, int] = field(default_factory=lambda: dict(DEMONSTRATIONS))
-    """Per scenario, the demonstration episodes recorded."""
+    scenarios: tuple[str, ...] = ("overtake", "left_turn")
+    methods: tuple[str, ...] = tuple(METHODS)
+    baselines: tuple[str, ...] = tuple(BASELINES)
+    """Behaviour-cloning baselines tested beside the RL methods."""
     record_workers: int = 2
     """Processes that drive the demonstrations at once (Ray reserves as many CPUs); the dataset
     is the same for any number."""
     extra_blind_spots: tuple[str, ...] = ()
     """Blind-spot modes tested besides the protocol's (``road_users``), e.g. ``none`` to tell the
     blind spot's effect from the lower traffic's; written to ``<run>/test-<mode>/``."""
-    scenarios: tuple[str, ...] = ("overtake", "left_turn")
-    methods: tuple[str, ...] = tuple(METHODS)
-    baselines: tuple[str, ...] = ("bc", "tebc")
-    """Behaviour-cloning policies tested beside the RL methods."""
-    rear_vacancy: float = 0.3
-    """Overtaking's ``--rear_vacancy`` for recording and fine-tuning (0 - the fixed traffic)."""
-    finetune_density_low: float | None = 0.5
-    """Fine-tuning's ``--density_low`` (None - every episode at density 1). The demonstrations
-    stay at density 1, the reference of the test's 60-80%."""
-    object_scenarios: tuple[str, ...] = ("overtake", "left_turn")
-    """Scenarios whose policies read the object-level state: every actor on the road users the
-    frames show (TEBC and the pta methods the Transformer over them, ``--policy=objects``; BC and
-    the cnn methods their pooled baseline, ``--policy=pooled``) instead of the frames."""
-    guided_options: dict[str, tuple[str, ...]] = field(
-        default_factory=lambda: {"left_turn": LEFT_TURN_RECIPE}
-    )
-    """Per scenario, ``pipeline.finetune`` options added to its guided runs (the surrogate's
-    rule, refits, updates per step: what a scenario's recipe needs beyond the defaults)."""
-    refits_per_run: dict[str, int] = field(default_factory=lambda: {"left_turn": 3})
-    """Per scenario, the refits of each guided run, evenly spaced (``--refit.every`` = episodes
-    / refits): as many rounds of DAgger in a short run as in a long one."""
-    finetune_options: dict[str, tuple[str, ...]] = field(
-        default_factory=lambda: {"left_turn": ("--updates_per_step=0.1",)}
-    )
-    """Per scenario, ``pipeline.finetune`` options of every method's runs."""
     bc_threads: int = 1
     """Torch threads (and Ray CPUs) of each behaviour-cloning trial."""
     finetune_threads: dict[str, int] = field(default_factory=dict)
@@ -121,39 +73,34 @@ class Profile:
     )
     """Per scenario, the episodes of the intervention probe driven by each guided run's initial
     actor and snapshots, for Fig. 7's curve (a scenario left out, or 0 - no probe)."""
+    demos: int | None = None
+    """Demonstration episodes of every scenario (None - each recipe's)."""
+    bc_steps: int | None = None
+    """Behaviour-cloning steps (None - each recipe's)."""
+    refits: int | None = None
+    """Refits of each guided run on scenarios whose recipe refits (None - the recipe's; 0 -
+    none)."""
 
-    def observation(self, scenario: str) -> str:
-        return "objects" if scenario in self.object_scenarios else "frames"
+    def demonstrations(self, scenario: str) -> int:
+        return recipe(scenario).demonstrations if self.demos is None else self.demos
 
     def probes(self, scenario: str) -> bool:
         return self.probe_episodes.get(scenario, 0) > 0
 
-    def traffic_options(self, scenario: str, stage: str) -> list[str]:
-        """The training-traffic options of ``stage`` (record or finetune) for ``scenario``."""
-        options = []
-        if self.rear_vacancy and scenario == "overtake":
-            options.append(f"--rear_vacancy={self.rear_vacancy}")
-        if stage == "finetune" and self.finetune_density_low is not None:
-            options.append(f"--density_low={self.finetune_density_low}")
-        return options
-
 
 PROFILES = {
-    "paper": Profile(bc_steps=4000, episodes=500, seeds=(0, 1, 2), test_episodes=50,
-                     test_seeds=3),
-    "quick": Profile(bc_steps=4000, episodes=60, seeds=(0, 1, 2), test_episodes=50,
-                     test_seeds=3, probe_episodes={"overtake": 120, "left_turn": 20}),
-    "demo": Profile(bc_steps=4000, episodes=150, seeds=(0,), test_episodes=50,
-                    test_seeds=1, scenarios=("overtake",), methods=("pta-rlhg",),
-                    baselines=("tebc",), probe_episodes={"overtake": 120},
-                    bc_threads=2, finetune_threads={"left_turn": 2}),
+    "paper": Profile(episodes=500, seeds=(0, 1, 2), test_episodes=50, test_seeds=3),
+    "quick": Profile(episodes=60, seeds=(0, 1, 2), test_episodes=50, test_seeds=3,
+                     probe_episodes={"overtake": 120, "left_turn": 20}),
+    "demo": Profile(episodes=150, seeds=(0,), test_episodes=50, test_seeds=1,
+                    scenarios=("overtake",), methods=("pta-rlhg",), baselines=("tebc",),
+                    probe_episodes={"overtake": 120}, bc_threads=2,
+                    finetune_threads={"left_turn": 2}),
 }  # fmt: skip
-"""One set of defaults (``Profile``'s: the object-level actors, varied training traffic, the
-left turn's recipe), three budgets. ``paper``: the paper's 500 episodes per run. ``quick``: every
-method and seed on this 2-core machine. ``demo``: the end-to-end pipeline on Overtake (``make
-demo``; ``make demo SCENARIO=left_turn`` on the left turn), PTA-RLHG and TEBC only
-(docs/experiments.md, "overtaking on object tokens", "the left turn on object tokens", "varied
-training traffic")."""
+"""Three budgets over the same recipes. ``paper``: the paper's 500 episodes per run. ``quick``:
+every method and seed on this 2-core machine. ``demo``: the end-to-end pipeline on Overtake
+(``make demo``; ``make demo SCENARIO=left_turn`` on the left turn), PTA-RLHG and TEBC only, one
+fine-tuning seed and one evaluation seed."""
 
 
 @dataclass
@@ -175,9 +122,9 @@ class StudyConfig:
     episodes: int | None = None
     """Fine-tuning episodes per run (default - the profile's)."""
     demos: int | None = None
-    """Demonstration episodes of every scenario (default - the profile's, per scenario)."""
+    """Demonstration episodes of every scenario (default - each scenario's recipe)."""
     bc_steps: int | None = None
-    """Behaviour-cloning steps (default - the profile's)."""
+    """Behaviour-cloning steps (default - each scenario's recipe)."""
     test_episodes: int | None = None
     """Test episodes per evaluation seed (default - the profile's)."""
     test_seeds: int | None = None
@@ -186,7 +133,7 @@ class StudyConfig:
     """Intervention-probe episodes per snapshot of each guided run, in every scenario (default -
     the profile's, per scenario; 0 - none)."""
     refits: int | None = None
-    """Refits of each guided run where the profile refits (default - its ``refits_per_run``;
+    """Refits of each guided run on scenarios whose recipe refits (default - the recipe's;
     0 - none)."""
     extra_blind_spots: list[str] | None = None
     """Blind-spot modes tested besides the protocol's (default: the profile's; ``[]``: none)."""
@@ -236,20 +183,21 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
         "test_episodes": config.test_episodes,
         "test_seeds": config.test_seeds,
         "extra_blind_spots": config.extra_blind_spots,
+        "demos": config.demos,
+        "refits": config.refits,
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
-    for name, least in (("probe_episodes", 0), ("demos", 1)):  # per-scenario fields
+    for name, least in (("probe_episodes", 0), ("demos", 1), ("refits", 0), ("bc_steps", 1)):
         value = getattr(config, name)
-        if value is not None:
-            if value < least:
-                raise ValueError(f"--{name} must be {least} or more, got {value}")
-            profile = replace(profile, **{name: {s: value for s in profile.scenarios}})
-    if config.refits is not None:
-        if config.refits < 0:
-            raise ValueError(f"--refits must be 0 or more, got {config.refits}")
-        refits = {s: config.refits for s in profile.refits_per_run} if config.refits else {}
-        profile = replace(profile, refits_per_run=refits)
+        if value is not None and value < least:
+            raise ValueError(f"--{name} must be {least} or more, got {value}")
+    if config.probe_episodes is not None:
+        probes = {s: config.probe_episodes for s in profile.scenarios}
+        profile = replace(profile, probe_episodes=probes)
+    unknown = set(profile.scenarios) - set(RECIPES)
+    if unknown:
+        raise ValueError(f"unknown scenarios {sorted(unknown)}; choose from {list(RECIPES)}")
     unknown = set(profile.methods) - set(METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
@@ -259,16 +207,15 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
         raise ValueError(
             f"unknown blind-spot modes {sorted(unknown)}; choose from {sorted(extra_modes)}"
         )
-    unknown = set(profile.baselines) - set(BC_POLICIES)
+    unknown = set(profile.baselines) - set(BASELINES)
     if unknown:
-        raise ValueError(f"unknown baselines {sorted(unknown)}; choose from {list(BC_POLICIES)}")
+        raise ValueError(f"unknown baselines {sorted(unknown)}; choose from {list(BASELINES)}")
     root = Path(config.root or f"outputs/study-{config.profile}").resolve()
     datasets = Path(config.datasets or f"datasets/study-{config.profile}").resolve()
     return profile, root, datasets
 
 
 PYTHON = [sys.executable, "-m"]
-CHECKPOINT_EVERY = FinetuneConfig.checkpoint_every
 
 
 def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> list[Trial]:
@@ -279,7 +226,7 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
         record = _record_trial(profile, scenario, root, demos)
         trials.append(record)
         bc_needed = set(profile.baselines) | {
-            PRETRAINED_BY[m] for m in profile.methods if m in PRETRAINED_BY
+            METHODS[m].init for m in profile.methods if METHODS[m].pretrained
         }
         trials += [
             _bc_trial(profile, scenario, name, root, demos, record.name, device)
@@ -289,7 +236,7 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
             (f"{scenario}/{name}", root / scenario / name, None) for name in profile.baselines
         ]
         for method in profile.methods:
-            bc = PRETRAINED_BY.get(method)  # a tested start: its trial name and folder
+            bc = METHODS[method].init  # a tested start: its trial name and folder
             start = (f"{scenario}/{bc}", root / scenario / bc) if bc in profile.baselines else None
             for seed in profile.seeds:
                 trial = _rl_trial(profile, scenario, method, seed, root, datasets, device)
@@ -310,11 +257,10 @@ def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> T
         "pipeline.record",
         f"--scenario={scenario}",
         "--guide=surrogate",
-        f"--episodes={profile.demos[scenario]}",
+        f"--episodes={profile.demonstrations(scenario)}",
         f"--dataset={demos}",
         "--seed=0",
         f"--workers={profile.record_workers}",
-        *profile.traffic_options(scenario, "record"),
     ]
     # a partial recording would be appended to: start it over
     return Trial(
@@ -328,18 +274,18 @@ def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> T
 
 def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Trial:
     folder = root / scenario / name
-    on_objects = profile.observation(scenario) == "objects"
     command = PYTHON + [
         "pipeline.pretrain",
         f"--dataset={demos}",
-        f"--policy={OBJECT_KIND[BC_POLICIES[name]] if on_objects else BC_POLICIES[name]}",
+        f"--policy={name}",
         f"--out={folder}",
-        f"--steps={profile.bc_steps}",
         "--eval_episodes=0",
         "--seed=0",
         f"--threads={profile.bc_threads}",
         f"--device={device}",
     ]
+    if profile.bc_steps is not None:
+        command.append(f"--steps={profile.bc_steps}")
     return Trial(
         f"{scenario}/{name}", folder, command, needs=[record_name], cpus=profile.bc_threads
     )
@@ -352,7 +298,6 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
         "pipeline.finetune",
         f"--scenario={scenario}",
         f"--method={method}",
-        f"--observation={profile.observation(scenario)}",
         f"--dataset={datasets / f'{scenario}-{method}-s{seed}'}",
         f"--demonstrations={datasets / f'{scenario}-demos'}",
         f"--episodes={profile.episodes}",
@@ -360,20 +305,15 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
         f"--out={folder}",
         f"--threads={threads}",
         f"--device={device}",
-        *profile.traffic_options(scenario, "finetune"),
-        *profile.finetune_options.get(scenario, ()),
     ]
-    if METHODS[method].guidance:
-        command += profile.guided_options.get(scenario, ())
-        if scenario in profile.refits_per_run:
-            every = max(1, profile.episodes // profile.refits_per_run[scenario])
-            command.append(f"--refit.every={every}")
-            if every < CHECKPOINT_EVERY:  # a snapshot at each refit, none between
-                command.append(f"--checkpoint_every={every}")
+    refits = METHODS[method].guidance and recipe(scenario).guided_refits
+    if refits and profile.refits is not None:
+        command.append(f"--refit.rounds={profile.refits}")
     needs = [f"{scenario}/record"]
-    if method in PRETRAINED_BY:
-        command.append(f"--init={root / scenario / PRETRAINED_BY[method]}")
-        needs.append(f"{scenario}/{PRETRAINED_BY[method]}")
+    start = METHODS[method].init
+    if start is not None:
+        command.append(f"--init={root / scenario / start}")
+        needs.append(f"{scenario}/{start}")
     name = f"{scenario}/{method}-s{seed}"
     return Trial(name, folder, command, needs, resumable=True, cpus=threads)
 

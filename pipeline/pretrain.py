@@ -14,7 +14,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import draccus
@@ -27,6 +27,7 @@ from pipeline.cli import one_line_errors
 from pipeline.offline_data import Transitions, demonstrations, split_episodes, with_speed_labels
 from pipeline.policy_eval import evaluate_policy, metrics
 from pipeline.protocol import evaluation_seeds, frame_options, policy_options, scenario_of_task
+from pipeline.recipes import BASELINES, recipe
 from policies.augment import random_shift
 from policies.checkpoint import save_pretrained
 from policies.config import KINDS, PolicyConfig
@@ -47,14 +48,17 @@ CHECKPOINT = "pretrained_model"
 class PretrainConfig:
     dataset: str = "datasets/overtake-demos"
     """LeRobot dataset recorded by ``make record`` (its scenario is read from its task)."""
-    policy: str = "pta"
-    """pta (TEBC - the Transformer-enabled actor), cnn (the BC baseline), objects (the
-    Transformer over the road users the frames show; needs a dataset with observation.objects)
-    or pooled (the BC baseline on those road users: no Transformer)."""
+    policy: str = "tebc"
+    """tebc or bc - the paper's baseline with the actor of the dataset's scenario recipe
+    (``pipeline.recipes``: on both scenarios the object-level actors, ``objects`` for TEBC and
+    ``pooled`` for BC); or an actor kind - pta (the Transformer-enabled actor on frames), cnn
+    (its baseline without the Transformer), objects (the Transformer over the road users the
+    frames show; needs a dataset with observation.objects) or pooled (those road users
+    max-pooled, no Transformer)."""
     out: str = "outputs/overtake/pta-bc"
     """Run folder - checkpoint, loss curves, evaluation."""
-    steps: int = 4000
-    """Gradient steps (4000 x 128 samples - about 3 min for PTA on 2 cores)."""
+    steps: int | None = None
+    """Gradient steps (default - the recipe's, 4000 x 128 samples on both scenarios)."""
     batch_size: int = 128
     """Samples per step."""
     lr: float | None = None
@@ -102,16 +106,28 @@ def validation_loss(actor: torch.nn.Module, data: Transitions, batch_size: int) 
     return total / len(data)
 
 
+def resolved(config: PretrainConfig, scenario: str) -> PretrainConfig:
+    """The config with the recipe of ``scenario`` filled in: a baseline's name (tebc, bc)
+    replaced by its actor kind, and the steps by the recipe's where none were given."""
+    choices = [*BASELINES, *KINDS]
+    if config.policy not in choices:
+        raise ValueError(f"unknown policy {config.policy!r}; choose one of {choices}")
+    steps = recipe(scenario).bc_steps if config.steps is None else config.steps
+    if steps < 1:
+        raise ValueError(f"--steps must be at least 1, got {steps}")
+    policy = config.policy
+    if policy in BASELINES:
+        policy = recipe(scenario).pretrain_defaults(policy)["policy"]
+    return replace(config, policy=policy, steps=steps)
+
+
 def pretrain(config: PretrainConfig) -> dict:
-    if config.policy not in KINDS:
-        raise ValueError(f"unknown policy {config.policy!r}; choose one of {list(KINDS)}")
-    if config.steps < 1:
-        raise ValueError(f"--steps must be at least 1, got {config.steps}")
+    root = Path(config.dataset)
+    config = resolved(config, dataset_scenario(root))
     device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
     keep_freed_memory()  # process-wide: glibc keeps freed batch memory for reuse
-    root = Path(config.dataset)
     observation = PolicyConfig(kind=config.policy).observation
     transitions, scenario = load_demonstrations(root, observation)
     train, val = split_episodes(transitions, config.validation_fraction, config.seed)
@@ -168,19 +184,26 @@ def pretrain(config: PretrainConfig) -> dict:
     return result
 
 
+def dataset_scenario(root: Path) -> str:
+    """The scenario of a dataset of demonstrations, read from its one task."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    if not (root / "meta" / "info.json").exists():
+        raise FileNotFoundError(f"{root} is not a LeRobot dataset (no meta/info.json)")
+    tasks = list(LeRobotDatasetMetadata(f"local/{root.name}", root=root).tasks.index)
+    if len(tasks) != 1:
+        raise ValueError(f"{root} holds {len(tasks)} tasks; behaviour cloning needs one scenario")
+    return scenario_of_task(tasks[0])
+
+
 def load_demonstrations(root: Path, observation: str = "frames") -> tuple[Transitions, str]:
     """The dataset's demonstrations (not the episodes fine-tuning runs appended) as policy
     states of ``observation`` (frames or objects), and their scenario, read from the dataset's
     one task."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
+    scenario = dataset_scenario(root)
     transitions = demonstrations(root, observation)
     if len(transitions) == 0:
         raise ValueError(f"{root} holds no demonstrations, only fine-tuning episodes")
-    tasks = list(LeRobotDatasetMetadata(f"local/{root.name}", root=root).tasks.index)
-    if len(tasks) != 1:
-        raise ValueError(f"{root} holds {len(tasks)} tasks; behaviour cloning needs one scenario")
-    scenario = scenario_of_task(tasks[0])
     if observation == "objects":
         return transitions, scenario
     options = frame_options(scenario)
@@ -270,7 +293,7 @@ def main() -> None:
     config = draccus.parse(config_class=PretrainConfig)
     result = pretrain(config)
     line = (
-        f"{config.policy} behaviour cloning on {result['train_frames']} frames"
+        f"{result['policy']} behaviour cloning on {result['train_frames']} frames"
         + (f" and {n} speed-label states" if (n := result["speed_label_states"]) else "")
         + ": "
         f"validation loss {result['kept_validation_loss']:.4f}, held-out variance explained "

@@ -1,12 +1,18 @@
 """The study sweep on a local Ray (tiny real trials), its resumption, and the report it feeds."""
 
 import json
+import shlex
+import subprocess
+from dataclasses import asdict
 from pathlib import Path
 
+import draccus
 import pytest
 
 from evaluation.report import ReportConfig, report
-from evaluation.study import PROFILES, StudyConfig, plan, resolve, study
+from evaluation.study import PROFILES, StudyConfig, Trial, plan, resolve, study
+from pipeline.cli import parse_with_defaults
+from pipeline.recipes import METHODS, finetune_defaults, record_defaults
 
 TINY = dict(
     profile="quick",
@@ -60,6 +66,11 @@ def test_the_sweep_runs_its_trials_on_ray_and_skips_them_when_rerun(tiny_study):
     assert (test.folder / "episodes.csv").read_bytes() == (start / "episodes.csv").read_bytes()
     run = json.loads((trials[2].folder / "run.json").read_text())
     assert run["episodes"] == 3 and run["surrogate"]
+    # the run and its start were trained with overtaking's recipe, which the study never names
+    used = json.loads((trials[2].folder / "config.json").read_text())
+    assert (used["observation"], used["rear_vacancy"], used["density_low"]) == ("objects", 0.3, 0.5)
+    actor = json.loads((trials[1].folder / "pretrained_model" / "config.json").read_text())
+    assert actor["kind"] == "objects"
     probe = next(t for t in trials if t.name == "overtake/pta-rlhg-s0/probe")
     curve = json.loads((probe.folder / "curve.json").read_text())["results"]
     assert [r["run_episode"] for r in curve] == [0, 3], "the start, then the last snapshot"
@@ -118,131 +129,124 @@ def test_report_without_runs_is_a_clear_error(tmp_path):
         report(ReportConfig(runs=str(tmp_path), out=str(tmp_path / "out")))
 
 
-def test_a_profiles_training_traffic_reaches_recording_and_fine_tuning_only():
-    from dataclasses import replace
+def stage_config(trial):
+    """The config the trial's stage runs with: its command parsed as the stage's ``main``
+    parses it (the scenario's recipe as defaults, the command line over them)."""
+    from pipeline.finetune import FinetuneConfig
+    from pipeline.pretrain import PretrainConfig, resolved
+    from pipeline.record import RecordConfig
 
-    traffic = ("--rear_vacancy", "--density_low")
-    _, root, datasets = resolve(StudyConfig(profile="quick"))
-    fixed = replace(PROFILES["quick"], rear_vacancy=0.0, finetune_density_low=None)
-    for trial in plan(fixed, root, datasets):
-        assert not [a for a in trial.command if a.startswith(traffic)], trial.name
-    expected = {
-        ("overtake", "pipeline.record"): {"--rear_vacancy=0.3"},
-        ("overtake", "pipeline.finetune"): {"--rear_vacancy=0.3", "--density_low=0.5"},
-        ("left_turn", "pipeline.finetune"): {"--density_low=0.5"},  # an overtaking option
-    }
-    for trial in plan(PROFILES["quick"], root, datasets):
-        options = {a for a in trial.command if a.startswith(traffic)}
-        key = (trial.name.split("/")[0], trial.command[2])
-        assert options == expected.get(key, set()), trial.name
+    args = trial.command[3:]
+    if trial.command[2] == "pipeline.finetune":
+        return parse_with_defaults(FinetuneConfig, finetune_defaults, args)
+    if trial.command[2] == "pipeline.record":
+        return parse_with_defaults(RecordConfig, record_defaults, args)
+    config = draccus.parse(PretrainConfig, args=args)
+    return resolved(config, trial.name.split("/")[0])
 
 
-def test_every_profile_shares_one_set_of_defaults_and_differs_only_in_budget():
-    from dataclasses import asdict
+IGNORED = {"dataset", "demonstrations", "init", "out", "seed", "episodes", "threads", "device"}
+"""What a run's options may differ in from the study's: paths, seeds, budgets, resources."""
 
-    budget = {"bc_steps", "episodes", "seeds", "test_episodes", "test_seeds"}
-    budget |= {"scenarios", "methods", "baselines", "probe_episodes"}
-    budget |= {"record_workers", "extra_blind_spots", "bc_threads", "finetune_threads"}
-    settings = {
-        name: {k: v for k, v in asdict(profile).items() if k not in budget}
-        for name, profile in PROFILES.items()
-    }
-    assert settings["quick"] == settings["paper"] == settings["demo"]
-    profile, root, datasets = resolve(StudyConfig(profile="quick"))
-    commands = {t.name: t.command for t in plan(profile, root, datasets)}
+
+def recipe_of(config) -> dict:
+    return {k: v for k, v in asdict(config).items() if k not in IGNORED}
+
+
+def test_every_stage_runs_its_scenarios_recipe_and_only_the_budget_comes_from_the_profile():
+    _, root, _ = resolve(StudyConfig(profile="quick"))
+    trials = {t.name: t for t in plan(*resolve(StudyConfig(profile="quick")))}
     for scenario in ("overtake", "left_turn"):
-        assert "--policy=pooled" in commands[f"{scenario}/bc"]
-        assert "--policy=objects" in commands[f"{scenario}/tebc"]
-        for method in ("td3", "rlfd", "hug-rl", "pa-rlhg", "pta-rl", "pta-rlhg"):
-            run = commands[f"{scenario}/{method}-s2"]
-            assert "--observation=objects" in run
-            on_left_turn = "--updates_per_step=0.1" in run
-            assert on_left_turn == (scenario == "left_turn"), "every method on the left turn"
-    assert f"--init={root / 'left_turn' / 'bc'}" in commands["left_turn/pa-rlhg-s0"]
-    assert "--refit.every=20" in commands["left_turn/hug-rl-s1"], "three refits in 60 episodes"
-    assert not [a for a in commands["overtake/hug-rl-s1"] if a.startswith("--refit")]
-    assert "--checkpoint_every=20" in commands["left_turn/hug-rl-s1"], "a snapshot at each refit"
-    assert not [a for a in commands["overtake/hug-rl-s1"] if a.startswith("--checkpoint_every")]
-    tests = {t.name: t for t in plan(profile, root, datasets) if t.name.endswith("/test")}
-    start_test = root / "left_turn" / "tebc" / "test"
-    assert f"--same_as={start_test}" in tests["left_turn/pta-rl-s2/test"].command
-    assert "left_turn/tebc/test" in tests["left_turn/pta-rl-s2/test"].needs
-    assert (
-        f"--same_as={root / 'overtake' / 'bc' / 'test'}"
-        in tests["overtake/pa-rlhg-s0/test"].command
-    )
-    assert not [a for a in tests["left_turn/hug-rl-s0/test"].command if "same_as" in a]
-    profile, root, datasets = resolve(StudyConfig(profile="quick", refits=0))
-    assert not [a for t in plan(profile, root, datasets) for a in t.command if "refit.every" in a]
-    with pytest.raises(ValueError, match="--refits"):
+        demos = stage_config(trials[f"{scenario}/record"]).episodes
+        assert demos == (20 if scenario == "overtake" else 100)
+        assert stage_config(trials[f"{scenario}/tebc"]).policy == "objects"
+        assert stage_config(trials[f"{scenario}/bc"]).policy == "pooled"
+        for method, spec in METHODS.items():
+            config = stage_config(trials[f"{scenario}/{method}-s2"])
+            assert config.observation == "objects" and config.density_low == 0.5
+            assert config.rear_vacancy == (0.3 if scenario == "overtake" else 0.0)
+            assert config.updates_per_step == (0.1 if scenario == "left_turn" else 1.0)
+            dagger = spec.guidance and scenario == "left_turn"
+            assert config.surrogate.label_every_step == dagger, (scenario, method)
+            assert config.refit.rounds == (3 if dagger else 0), (scenario, method)
+            start = None if spec.init is None else str(root / scenario / spec.init)
+            assert config.init == start
+    assert stage_config(trials["overtake/record"]).rear_vacancy == 0.3
+    assert stage_config(trials["left_turn/record"]).rear_vacancy == 0.0
+    for name in PROFILES:  # every profile: the same recipes, other budgets
+        for trial in plan(*resolve(StudyConfig(profile=name))):
+            if trial.name in trials and trial.command[2].startswith("pipeline."):
+                mine, theirs = stage_config(trial), stage_config(trials[trial.name])
+                assert recipe_of(mine) == recipe_of(theirs), (name, trial.name)
+    fewer = {t.name: t for t in plan(*resolve(StudyConfig(refits=1, demos=5, bc_steps=7)))}
+    assert stage_config(fewer["left_turn/pta-rlhg-s0"]).refit.rounds == 1
+    assert stage_config(fewer["overtake/pta-rlhg-s0"]).refit.rounds == 0
+    assert stage_config(fewer["left_turn/record"]).episodes == 5
+    assert stage_config(fewer["left_turn/bc"]).steps == 7
+    with pytest.raises(ValueError, match="--refits must be 0 or more, got -1"):
         resolve(StudyConfig(refits=-1))
     with pytest.raises(ValueError, match="--demos must be 1 or more, got 0"):
         resolve(StudyConfig(demos=0))
-    probes = {
-        t.name: t.command for t in plan(*resolve(StudyConfig(profile="quick"))) if "probe" in t.name
-    }
-    assert "--episodes=120" in probes["overtake/pta-rlhg-s0/probe"]
-    assert "--episodes=20" in probes["left_turn/hug-rl-s2/probe"]
-    fewer = {t.name: t.command for t in plan(*resolve(StudyConfig(probe_episodes=7)))}
-    assert "--episodes=7" in fewer["left_turn/pa-rlhg-s1/probe"]
-    assert not [n for n in plan(*resolve(StudyConfig(probe_episodes=0))) if "probe" in n.name]
+
+
+def make_command(*assignments: str) -> list[str]:
+    """The stage command ``make`` runs for a target and its variables (``make -n``)."""
+    out = subprocess.run(
+        ["make", "-n", "--no-print-directory", *assignments],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).parents[1],
+    ).stdout
+    command = out.replace("\\\n", " ").strip().splitlines()[-1]
+    return ["python", "-m", *shlex.split(command.split(" -m ", 1)[1])]
+
+
+def test_make_pretrain_and_finetune_with_no_options_train_what_the_study_trains(tmp_path):
+    demo = resolve(StudyConfig(profile="demo", scenarios=["left_turn"]))
+    trials = {t.name: t for t in plan(*demo)}
+    demos = str(tmp_path / "demos")
+    finetune = make_command(
+        "finetune", "SCENARIO=left_turn", "METHOD=pta-rlhg", "INIT=a", f"DEMOS={demos}",
+        "EPISODES=2",
+    )  # fmt: skip
+    run = Trial("left_turn/pta-rlhg-s0", tmp_path, finetune)
+    assert recipe_of(stage_config(run)) == recipe_of(stage_config(trials[run.name]))
+    pretrain = make_command("pretrain", f"DATASET={demos}", f"OUT={tmp_path / 'tebc'}")
+    bc = stage_config(Trial("left_turn/tebc", tmp_path, pretrain))
+    study_bc = stage_config(trials["left_turn/tebc"])
+    assert (bc.policy, bc.steps) == (study_bc.policy, study_bc.steps) == ("objects", 4000)
+    record = make_command("record", "SCENARIO=left_turn", f"DATASET={demos}")
+    assert stage_config(Trial("left_turn/record", tmp_path, record)).episodes == 100
+
+
+def test_threads_and_cpus_of_each_trial_follow_the_profile():
+    from dataclasses import replace
+
+    _, root, datasets = resolve(StudyConfig(profile="quick"))
+    threads = replace(PROFILES["quick"], finetune_threads={"left_turn": 2})
+    trials = plan(threads, root, datasets)
+    two = {t.name for t in trials if t.cpus == 2 and t.resumable}
+    assert two == {t.name for t in trials if t.name.startswith("left_turn/") and t.resumable}
+    assert all(stage_config(t).threads == 2 for t in trials if t.name in two)
+    assert all(stage_config(t).threads == 1 for t in trials if t.resumable and t.name not in two)
+    records = [t for t in trials if t.name.endswith("/record")]
+    assert records and all(t.cpus == 2 and stage_config(t).workers == 2 for t in records)
+    cloned = [t for t in trials if "pipeline.pretrain" in t.command]
+    assert cloned and all(t.cpus == 1 and stage_config(t).threads == 1 for t in cloned)
+    tests = {t.name: t for t in trials if t.name.endswith("/test")}
+    assert "left_turn/tebc/test" in tests["left_turn/pta-rl-s2/test"].needs
+    assert "left_turn/tebc/test" not in tests["left_turn/hug-rl-s0/test"].needs
+    probes = {t.name for t in plan(*resolve(StudyConfig(probe_episodes=0))) if "probe" in t.name}
+    assert not probes
     with pytest.raises(ValueError, match="--probe_episodes must be 0 or more, got -1"):
         resolve(StudyConfig(probe_episodes=-1))
 
 
-def test_a_scenarios_guided_options_and_threads_reach_its_fine_tuning_runs_only():
-    from dataclasses import replace
-
-    flag = "--surrogate.label_every_step=true"
-    _, root, datasets = resolve(StudyConfig(profile="quick"))
-    recipe = replace(
-        PROFILES["quick"],
-        guided_options={"left_turn": (flag,)},
-        finetune_threads={"left_turn": 2},
-    )
-    trials = plan(recipe, root, datasets)
-    with_flag = {t.name for t in trials if flag in t.command}
-    expected = {f"left_turn/{m}-s{s}" for m in ("pta-rlhg", "pa-rlhg", "hug-rl") for s in (0, 1, 2)}
-    assert with_flag == expected
-    two = {t.name for t in trials if t.cpus == 2 and t.resumable}
-    assert two == {t.name for t in trials if t.name.startswith("left_turn/") and t.resumable}
-    assert all("--threads=2" in t.command for t in trials if t.name in two)
-    assert all("--threads=1" in t.command for t in trials if t.resumable and t.name not in two)
-    records = [t for t in trials if t.name.endswith("/record")]
-    assert records and all(t.cpus == 2 and "--workers=2" in t.command for t in records)
-    cloned = [t for t in trials if "pipeline.pretrain" in t.command]
-    assert cloned and all(t.cpus == 1 and "--threads=1" in t.command for t in cloned)
-    two_threads = plan(replace(recipe, bc_threads=2), root, datasets)
-    assert all(
-        t.cpus == 2 and "--threads=2" in t.command
-        for t in two_threads
-        if "pipeline.pretrain" in t.command
-    )
-
-
-def test_the_demo_profile_runs_both_scenarios_on_the_object_level_actor():
-    from dataclasses import replace
-
-    both = ["overtake", "left_turn"]
-    profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=both))
-    commands = {t.name: t.command for t in plan(profile, root, datasets)}
-    for scenario in both:
-        assert "--policy=objects" in commands[f"{scenario}/tebc"]
-        assert "--observation=objects" in commands[f"{scenario}/pta-rlhg-s0"]
-    assert "--episodes=20" in commands["overtake/record"]
-    assert "--episodes=100" in commands["left_turn/record"]
-    assert (
-        "overtake/pta-rlhg-s0/probe" in commands and "left_turn/pta-rlhg-s0/probe" not in commands
-    )
-    assert "--surrogate.danger_only=true" in commands["left_turn/pta-rlhg-s0"]
-    assert "--surrogate.danger_only=true" not in commands["overtake/pta-rlhg-s0"]
-    profile, root, datasets = resolve(StudyConfig(profile="demo", scenarios=both, demos=5))
-    commands = {t.name: t.command for t in plan(profile, root, datasets)}
-    assert all("--episodes=5" in commands[f"{s}/record"] for s in both)
-    pixels = replace(PROFILES["quick"], object_scenarios=())
-    commands = {t.name: t.command for t in plan(pixels, root, datasets)}
-    assert "--policy=pta" in commands["overtake/tebc"] and "--policy=cnn" in commands["overtake/bc"]
-    assert "--observation=frames" in commands["overtake/pta-rlhg-s0"]
+def test_the_demo_profile_runs_overtaking_and_one_seed():
+    profile, _, _ = resolve(StudyConfig(profile="demo"))
+    assert profile.scenarios == ("overtake",) and profile.seeds == (0,)
+    assert profile.methods == ("pta-rlhg",) and profile.baselines == ("tebc",)
 
 
 def test_a_tiny_profiles_report_holds_every_method_and_both_scenarios(tmp_path):
