@@ -18,10 +18,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
-from pipeline.dataset import Frame, episode_columns, pad_speed_labels
+from pipeline.dataset import Frame, episode_columns, pad_speed_labels, total_episodes
 from pipeline.writer import SUMMARIES
 from scenarios.base import STATE_FIELDS
+from scenarios.config import RewardConfig
+from scenarios.left_turn import LeftTurnEnv
+from scenarios.overtake import OvertakeEnv
+from scenarios.reward import TERMINALS, constants_used
 from scenarios.state import EGO_SCALES, object_state, policy_state
 
 OBSERVATIONS = ("frames", "objects")
@@ -321,8 +326,78 @@ def episode_summaries(root: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def demonstrations(root: Path, observation: str = "frames") -> Transitions:
-    """The recorded demonstrations of a dataset: its episodes no fine-tuning run appended."""
+def demonstrations(
+    root: Path, observation: str = "frames", reward: RewardConfig | None = None
+) -> Transitions:
+    """The recorded demonstrations of a dataset: its episodes no fine-tuning run appended.
+    With ``reward`` (the constants of the run they are replayed in), a ``ValueError`` unless
+    ``reward`` gives them the rewards they hold (:func:`check_demonstration_rewards`)."""
+    if reward is not None:
+        check_demonstration_rewards(root, reward)
     data = load_transitions(root, observation=observation)
     online = [r["index"] for r in episode_summaries(root) if "run" in r]
     return data.select(~np.isin(data.episode_index, online))
+
+
+def check_demonstration_rewards(root: Path, reward: RewardConfig) -> None:
+    """A ``ValueError`` naming the constants that differ unless every demonstration of
+    ``root`` was rewarded with ``reward``'s value of each constant its rewards hold
+    (``scenarios.reward.constants_used``: the speed and comfort weights, and the constant of
+    the outcome it ended in); an episode stored without its constants was rewarded with the
+    default ``RewardConfig``. A mismatch is refused, not re-rewarded: a step's reward is the
+    float32 of a float64 sum, and the speed and acceleration it rewards are those after the
+    step, which the dataset keeps only as the next state's float32 and not at all after an
+    episode's last step, so a re-rewarded step would differ from the environment's."""
+    recorded, ours = _demonstration_constants(Path(root), reward)
+    differing = {n: v for n, v in recorded.items() if v != {ours[n]}}
+    if differing:
+        was = ", ".join(f"{n}={'/'.join(map(str, sorted(v)))}" for n, v in differing.items())
+        now = ", ".join(f"{n}={ours[n]}" for n in differing)
+        flags = " ".join(f"--reward.{n}={ours[n]}" for n in differing)
+        raise ValueError(
+            f"{root}: its demonstrations were rewarded with {was}, this run with {now}: record "
+            f"the demonstrations again with the same --reward ({flags}), or drop the option"
+        )
+
+
+def _demonstration_constants(root: Path, reward: RewardConfig) -> tuple[dict, dict]:
+    """The values each constant the demonstrations' rewards hold was recorded with (name ->
+    set), and ``reward``'s values of the same constants. An episode without a summary row, or
+    whose row lacks an outcome flag, may have ended in any outcome: their constants count."""
+    comfort = dataset_comfort(root)
+    rows = {r["index"]: r for r in episode_summaries(root)}  # a replayed journal may repeat one
+    recorded, ours = {}, {}
+    for index in range(total_episodes(root)):
+        row = rows.get(index)
+        if row is not None and "run" in row:
+            continue  # a fine-tuning run's episode, not a demonstration
+        outcomes = TERMINALS if row is None else [t for t in TERMINALS if row.get(t, True)]
+        for name, value in constants_used(recorded_reward(root, row), comfort, outcomes).items():
+            recorded.setdefault(name, set()).add(value)
+        ours.update(constants_used(reward, comfort, outcomes))
+    return recorded, ours
+
+
+def recorded_reward(root: Path, row: dict | None) -> RewardConfig:
+    """The constants an episode was rewarded with, from its summary row; the default
+    ``RewardConfig`` for a row written before episodes stored theirs (or no row at all)."""
+    stored = (row or {}).get("reward_config") or {}
+    unknown = sorted(set(stored) - {f.name for f in fields(RewardConfig)})
+    if unknown:
+        raise ValueError(
+            f"{root}: episode {row['index']} was rewarded with constants this code does not know "
+            f"({unknown}): load it with the version of pta-rlhg that recorded it"
+        )
+    return RewardConfig(**stored)
+
+
+def dataset_comfort(root: Path) -> str:
+    """The comfort quantity of the dataset's scenario (its ``COMFORT``), read from its task."""
+    path = Path(root) / "meta" / "tasks.parquet"
+    if not path.exists():
+        raise FileNotFoundError(f"{root} is not a LeRobot dataset (no meta/tasks.parquet)")
+    tasks = list(pq.read_table(path).to_pandas().index)
+    scenarios = {cls.TASK: cls for cls in (OvertakeEnv, LeftTurnEnv)}
+    if len(tasks) != 1 or tasks[0] not in scenarios:
+        raise ValueError(f"{root} holds the tasks {tasks}, not one scenario's: record it again")
+    return scenarios[tasks[0]].COMFORT

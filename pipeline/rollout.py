@@ -43,6 +43,10 @@ class EpisodeSummary:
     """Wall-clock seconds from the first step to the end (paced episodes - steps / 5 Hz)."""
     guide_settings: dict = field(default_factory=dict)
     """The guide's settings (a person's - realtime_factor, profile, ...; empty otherwise)."""
+    reward_config: dict = field(default_factory=dict)
+    """The constants the episode was rewarded with (the environment's ``RewardConfig``, as a
+    dict): recording and fine-tuning store it with the episode, so that demonstrations are
+    replayed only under the reward they were recorded with (``offline_data.demonstrations``)."""
 
 
 class Pacer:
@@ -123,7 +127,9 @@ def run_episode(
         guide.reset(episode)
     if hasattr(agent, "reset"):
         agent.reset()
-    summary = EpisodeSummary(episode=episode, seed=seed)
+    summary = EpisodeSummary(
+        episode=episode, seed=seed, reward_config=env.unwrapped.reward_config.as_dict()
+    )
     if guide is not None:
         summary.guide_settings = dict(getattr(guide, "settings", {}))
     paced = guide is not None and getattr(guide, "realtime", False)

@@ -7,7 +7,6 @@ its route geometry (``_create_scene``, ``_route_progress``, ``_outcome_flags``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from gymnasium import spaces
@@ -19,6 +18,7 @@ from highway_env.road.graphics import RoadGraphics
 
 from scenarios.config import BLIND_SPOT_MODES, REWARD_TERMS, CameraConfig, RewardConfig
 from scenarios.geometry import NO_CONFLICT_TTC, time_to_collision
+from scenarios.reward import Outcome, reward_terms
 from scenarios.vehicles import Pedestrian
 
 STATE_FIELDS = (
@@ -49,20 +49,6 @@ STATE_FIELDS = (
 STATE_LOW = np.array([0.0, -np.pi, -50.0, -100.0, -100.0, -1.0, 0.0, 0.0, 1.0], dtype=np.float32)
 STATE_HIGH = np.array([50.0, np.pi, 50.0, 100.0, 100.0, 1.0, 1000.0, 10.0, 10.0], dtype=np.float32)
 """Bounds of the state fields; values are clipped into them (none is reached in normal driving)."""
-
-
-@dataclass
-class Outcome:
-    """How the episode stands after a step; at most one terminal flag is set."""
-
-    success: bool = False
-    collision: bool = False
-    route_off: bool = False
-    wrong_destination: bool = False
-
-    @property
-    def terminal(self) -> bool:
-        return self.success or self.collision or self.route_off or self.wrong_destination
 
 
 class EgoCommand(ActionType):
@@ -139,6 +125,9 @@ class DrivingScenario(AbstractEnv):
     """Natural-language instruction of the scenario (the LeRobot task string)."""
     ACTION_NAME = ""
     """What the one action dimension commands (``steering`` or ``pedal``)."""
+    COMFORT = ""
+    """What the comfort term penalises (a key of ``scenarios.reward.COMFORT_WEIGHTS``): the
+    ``steering`` command or the ``longitudinal_acceleration``."""
     camera = CameraConfig()
 
     def __init__(
@@ -309,23 +298,19 @@ class DrivingScenario(AbstractEnv):
     def _other_road_users(self) -> list:
         return [v for v in self.road.vehicles if v is not self.vehicle] + list(self.road.objects)
 
-    def _comfort_penalty(self) -> float:
-        raise NotImplementedError
-
     # --- reward, state, info ------------------------------------------------------------------
+    def _comfort_quantity(self) -> float:
+        """The quantity the comfort term penalises, as ``COMFORT`` names it: the executed
+        command (``steering``) or the longitudinal acceleration over the step [m/s^2]."""
+        if self.COMFORT == "steering":
+            return self._last_action
+        return self._accelerations[0]
+
     def _reward_terms(self, outcome: Outcome) -> dict[str, float]:
-        r = self.reward_config
-        return {
-            "success": r.success if outcome.success else 0.0,
-            "collision": r.collision if outcome.collision else 0.0,
-            "route_off": r.route_off
-            if outcome.route_off
-            else r.wrong_destination
-            if outcome.wrong_destination
-            else 0.0,
-            "speed": r.speed_weight * float(self.vehicle.speed),
-            "comfort": -self._comfort_penalty(),
-        }
+        """The step's itemised reward: the one definition, ``scenarios.reward.reward_terms``."""
+        return reward_terms(
+            self.reward_config, outcome, self.vehicle.speed, self.COMFORT, self._comfort_quantity()
+        )
 
     # highway-env's abstract hooks, for code that calls them directly; ``step`` above does not.
     def _reward(self, action) -> float:

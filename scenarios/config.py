@@ -11,7 +11,8 @@ from dataclasses import asdict, dataclass
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """``r = r_success + r_collision + r_route-off + r_speed + r_comfort`` (paper IV-B-3)."""
+    """``r = r_success + r_collision + r_route-off + r_speed + r_comfort`` (paper IV-B-3): the
+    constants; ``scenarios.reward.reward_terms`` is the one function that applies them."""
 
     success: float = 10.0
     """C1 - reward on the step the destination is reached."""

@@ -18,9 +18,10 @@ from highway_env.envs.intersection_env import IntersectionEnv
 from highway_env.road.lane import AbstractLane
 from highway_env.road.regulation import RegulatedRoad
 
-from scenarios.base import DrivingScenario, Outcome
+from scenarios.base import DrivingScenario
 from scenarios.config import CameraConfig
 from scenarios.lane_search import LaneSearchNetwork, NeighbourSearchRoad
+from scenarios.reward import Outcome
 from scenarios.vehicles import AggressiveCar, PedalEgo, Pedestrian
 
 EGO_ROUTE = (("o0", "ir0", 0), ("ir0", "il1", 0), ("il1", "o1", 0))
@@ -113,6 +114,7 @@ class LeftTurnEnv(DrivingScenario):
     SCENARIO = "left_turn"
     TASK = "Turn left at the unsignalised intersection, yielding to pedestrians and traffic."
     ACTION_NAME = "pedal"
+    COMFORT = "longitudinal_acceleration"
     camera = CameraConfig(
         width=160, height=90, scaling=2.0, centering=(0.5, 0.6), blind_spot=(0.0, 0.2, 0.25, 0.7)
     )
@@ -326,9 +328,6 @@ class LeftTurnEnv(DrivingScenario):
 
     def _other_road_users(self) -> list:
         return [v for v in self.road.vehicles if v is not self.vehicle] + self.road.pedestrians
-
-    def _comfort_penalty(self) -> float:
-        return self.reward_config.acceleration_comfort_weight * abs(self._accelerations[0])
 
     def _scenario_info(self) -> dict:
         return {"hit_pedestrian": bool(self.road.ego_hit_pedestrian)}

@@ -17,9 +17,10 @@ import numpy as np
 from highway_env.road.road import RoadNetwork
 from highway_env.utils import wrap_to_pi
 
-from scenarios.base import DrivingScenario, Outcome
+from scenarios.base import DrivingScenario
 from scenarios.config import CameraConfig
 from scenarios.lane_search import LaneSearchNetwork, NeighbourSearchRoad
+from scenarios.reward import Outcome
 from scenarios.vehicles import Car, SteeredEgo, Truck
 
 
@@ -57,6 +58,7 @@ class OvertakeEnv(DrivingScenario):
     SCENARIO = "overtake"
     TASK = "Overtake the slow vehicles: change from lane 1 to lane 2, then to lane 3."
     ACTION_NAME = "steering"
+    COMFORT = "steering"
     LANES = 3
     camera = CameraConfig(scaling=1.75, centering=(0.3, 0.5), blind_spot=(0.0, 0.0, 0.22, 0.4))
     traffic = OvertakeTraffic()
@@ -165,9 +167,6 @@ class OvertakeEnv(DrivingScenario):
                 return Outcome(success=True)
             return Outcome(wrong_destination=True)
         return Outcome()
-
-    def _comfort_penalty(self) -> float:
-        return self.reward_config.steering_comfort_weight * abs(self._last_action)
 
     def _scenario_info(self) -> dict:
         return {"lane": self.paper_lane()}
