@@ -74,21 +74,11 @@ class SurrogateConfig:
     """Std of Gaussian noise on the surrogate's action (a person is not a controller). What it
     drives is noisy, its label (``complementary_info.guide_action``, what behaviour cloning
     fits) is not."""
-    fatigue: float = 1.0
-    """Willingness to take over is ``fatigue ** episode`` (1.0 - never tires)."""
     label_every_step: bool = False
     """Say what it would do at every step it leaves to the agent (its expert's action, without
     the noise), so that fine-tuning's supervised term learns in every state the agent drives
     into (DAgger's labels), not only in the takeovers. A script can; a person labels only what
     they drive."""
-    perturbation_rate: float = 0.0
-    """Demonstrations only - the chance per step of starting a perturbation, a constant action
-    drawn uniformly in [-1, 1] and driven for ``perturbation_steps`` steps while the label stays
-    the expert's action - so that the demonstrations also show how the expert recovers from
-    states its own driving never enters (early entries, stops in the box), where a clone's
-    mistakes take it (DART and ChauffeurNet's perturbations, correlated over time). 0 - off."""
-    perturbation_steps: int = 10
-    """How long a perturbation lasts [steps of 0.2 s]."""
     speed_offsets: list[float] | None = None
     """Counterfactual labels (the left turn) - at every step it labels, also say what its expert
     would do in the same scene at the ego's speed plus each offset [m/s] (clipped to the ego's
@@ -96,9 +86,9 @@ class SurrogateConfig:
     the speed from states a few m/s faster or slower than the ones driven. None - the
     scenario's (``SURROGATE_SPEED_OFFSETS``); [] - none. A script can; a person cannot."""
     seed: int = 0
-    """Seed of the noise, fatigue and perturbation draws; each episode draws from its own stream
-    (``seed``, episode index), so that an episode is the same whichever episodes came before it
-    (recording in parallel workers, resuming a run)."""
+    """Seed of the action noise; each episode draws from its own stream (``seed``, episode
+    index), so that an episode is the same whichever episodes came before it (recording in
+    parallel workers, resuming a run)."""
 
 
 class SurrogateHuman:
@@ -125,14 +115,6 @@ class SurrogateHuman:
             raise ValueError(
                 f"style must be auto, standard or (on the left turn) cautious, got {style!r}"
             )
-        if not 0.0 <= self.config.perturbation_rate <= 1.0:
-            raise ValueError(
-                f"perturbation_rate must be in [0, 1], got {self.config.perturbation_rate}"
-            )
-        if self.config.perturbation_steps < 1:
-            raise ValueError(
-                f"perturbation_steps must be at least 1, got {self.config.perturbation_steps}"
-            )
         offsets = self.config.speed_offsets
         self.speed_offsets = tuple(
             SURROGATE_SPEED_OFFSETS.get(scenario, ()) if offsets is None else offsets
@@ -145,14 +127,16 @@ class SurrogateHuman:
         self.reset(0)
 
     def reset(self, episode: int) -> None:
+        """Start episode ``episode``: its own noise stream, the expert and the rule reset."""
         self.rng = np.random.default_rng([self.config.seed, episode])
+        # The stream's first draw is spent (it once decided a tired surrogate's willingness), so
+        # that the noise, and every dataset and run recorded with it, stay reproducible.
+        self.rng.uniform()
         self.expert.reset()
-        self.willing = self.rng.uniform() < self.config.fatigue**episode
         self._disagreeing = 0
         self._pending: tuple[int, str] | None = None  # (steps until control, reason)
         self._held = 0
         self._in_control_reason: str | None = None
-        self._perturbation: tuple[np.ndarray, int] | None = None  # (action, steps left)
 
     @property
     def settings(self) -> dict:
@@ -163,9 +147,6 @@ class SurrogateHuman:
             settings["danger_only"] = True
         if self.speed_offsets:
             settings["speed_offsets"] = list(self.speed_offsets)
-        if c.perturbation_rate > 0:
-            settings["perturbation_rate"] = c.perturbation_rate
-            settings["perturbation_steps"] = c.perturbation_steps
         return settings
 
     def notice(self, text: str) -> None:
@@ -219,7 +200,7 @@ class SurrogateHuman:
         self, expert_action: np.ndarray, env, agent_action: np.ndarray | None
     ) -> GuideDecision:
         if agent_action is None:
-            return self._demonstrate(expert_action)
+            return self._drive(expert_action, "demonstration")
         c = self.config
         if self._in_control_reason is not None:
             self._held += 1
@@ -231,8 +212,6 @@ class SurrogateHuman:
                 self._in_control_reason = None
             else:
                 return self._drive(expert_action, self._in_control_reason)
-        if not self.willing:
-            return self._leave(expert_action)
         gap = abs(float(expert_action[0] - agent_action[0]))
         self._disagreeing = self._disagreeing + 1 if gap > c.disagreement else 0
         if self._pending is None:
@@ -249,19 +228,6 @@ class SurrogateHuman:
                 return self._drive(expert_action, reason)
             self._pending = (steps - 1, reason)
         return self._leave(expert_action)
-
-    def _demonstrate(self, expert_action: np.ndarray) -> GuideDecision:
-        """A demonstration step: the expert's action, or a perturbation's; the expert labels it."""
-        c = self.config
-        if self._perturbation is None and c.perturbation_rate > 0:
-            if self.rng.uniform() < c.perturbation_rate:
-                action = self.rng.uniform(-1.0, 1.0, size=expert_action.shape)
-                self._perturbation = (action.astype(np.float32), c.perturbation_steps)
-        if self._perturbation is not None:
-            action, left = self._perturbation
-            self._perturbation = (action, left - 1) if left > 1 else None
-            return GuideDecision(True, action, "perturbation", expert_action)
-        return self._drive(expert_action, "demonstration")
 
     def _drive(self, expert_action: np.ndarray, reason: str) -> GuideDecision:
         """The surrogate drives: its expert's action with its noise, labelled without it."""

@@ -28,16 +28,18 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 from tqdm import tqdm
 
 from guides import SessionEnded, SurrogateConfig
+from pipeline.cli import one_line_errors, parse_with_defaults
 from pipeline.dataset import scenario_features
 from pipeline.mcap_log import McapLog
+from pipeline.recipes import record_defaults
 from pipeline.rollout import run_episode
 from pipeline.session import guide_of, make_training_env, write_card
 from pipeline.writer import EpisodeWriter
 from scenarios import ENV_IDS
+from scenarios.config import RewardConfig
 
 
 @dataclass
@@ -45,7 +47,8 @@ class RecordConfig:
     scenario: str = "overtake"
     """overtake or left_turn."""
     guide: str = "surrogate"
-    """surrogate (a scripted stand-in), keyboard, gamepad or g29 (a person, in a window)."""
+    """surrogate (a scripted stand-in), keyboard, gamepad or g29 (a person, in a window; g29 - the
+    gamepad guide with the Logitech G29 wheel and pedals' axes)."""
     episodes: int = 20
     """Episodes to record (a person's discarded episodes do not count)."""
     dataset: str = "datasets/overtake-demos"
@@ -63,8 +66,6 @@ class RecordConfig:
     """Varied traffic - each episode draws its density uniformly in [density_low, density] from
     its seed (the scenario's ``density_low``); None, the default, keeps every episode at
     ``density``."""
-    gamepad_profile: str = "gamepad"
-    """Axis mapping of the gamepad guide - gamepad or g29 (Logitech G29 wheel and pedals)."""
     realtime_factor: float = 1.0
     """A person's episodes run at this times real time (0.5 - half speed); not the surrogate's."""
     countdown: int = 3
@@ -72,6 +73,10 @@ class RecordConfig:
     duration: float | None = None
     """Simulated seconds per episode (None - the scenario's own, 15 s overtaking, 35 s left
     turn)."""
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    """Reward constants the episodes are rewarded with (``--reward.speed_weight=0.02``, ...);
+    each episode stores them, and a fine-tuning run that preloads the demonstrations must use
+    the same."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     """How the surrogate human behaves."""
     workers: int = 1
@@ -111,7 +116,7 @@ def record(config: RecordConfig) -> dict:
 
 def _recording_env(config: RecordConfig):
     env = make_training_env(
-        config.scenario, config.density, config.rear_vacancy, config.density_low
+        config.scenario, config.density, config.rear_vacancy, config.density_low, config.reward
     )
     if config.duration is not None:
         env.unwrapped.config["duration"] = float(config.duration)
@@ -257,8 +262,9 @@ def _exit_on_sigterm(signum, frame) -> None:
     raise SystemExit(128 + signum)  # unwinds through ``finally`` like Ctrl-C: the log is closed
 
 
+@one_line_errors
 def main() -> None:
-    config = draccus.parse(config_class=RecordConfig)
+    config = parse_with_defaults(RecordConfig, record_defaults)
     result = record(config)
     discarded = f", {result['discarded']} discarded" if config.guide != "surrogate" else ""
     print(

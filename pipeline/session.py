@@ -40,7 +40,6 @@ def make_guide(
     scenario: str,
     guide: str,
     surrogate: SurrogateConfig | None = None,
-    gamepad_profile: str = "gamepad",
     realtime_factor: float = 1.0,
     countdown: int = 3,
 ) -> Guide:
@@ -54,22 +53,16 @@ def make_guide(
     if guide == "keyboard":
         return KeyboardGuide(action_name, **person)
     if guide in ("gamepad", "g29"):
-        profile = "g29" if guide == "g29" else gamepad_profile
+        profile = "g29" if guide == "g29" else "gamepad"  # the wheel's axes, or a gamepad's
         return GamepadGuide(action_name, profile, **person)
     raise ValueError(f"unknown guide {guide!r}; choose one of {[*GUIDES, 'g29']}")
 
 
 def guide_of(config) -> Guide:
     """:func:`make_guide` from a stage's config (recording's or fine-tuning's): its
-    ``scenario``, ``guide``, ``surrogate``, ``gamepad_profile``, ``realtime_factor`` and
-    ``countdown``."""
+    ``scenario``, ``guide``, ``surrogate``, ``realtime_factor`` and ``countdown``."""
     return make_guide(
-        config.scenario,
-        config.guide,
-        config.surrogate,
-        config.gamepad_profile,
-        config.realtime_factor,
-        config.countdown,
+        config.scenario, config.guide, config.surrogate, config.realtime_factor, config.countdown
     )
 
 
@@ -114,11 +107,6 @@ def _guide_line(row: dict) -> str:
     if row["surrogate"]:
         labels = ", labelling every step" if settings.get("label_every_step") else ""
         labels += ", taking over only in danger" if settings.get("danger_only") else ""
-        if settings.get("perturbation_rate"):
-            labels += (
-                f", perturbed: rate {settings['perturbation_rate']}, "
-                f"{settings['perturbation_steps']} steps"
-            )
         return f"surrogate (scripted stand-in, not a person{labels})"
     details = ", ".join(f"{key}={value}" for key, value in sorted(settings.items()))
     return f"{row['guide']} ({details})" if details else row["guide"]

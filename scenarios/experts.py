@@ -181,7 +181,7 @@ class LeftTurnExpert:
 
     After each call ``crossing_clear`` says whether the *go* profile (cruise on, no car ahead to
     stop behind) was clear of everyone it knows of: the gap decision itself, which a policy has
-    to read from its frames (``evaluation.learnability``).
+    to read from its frames (``lab.learnability``).
     """
 
     BRAKE_MAX = PedalEgo.BRAKE_MAX

@@ -1,8 +1,8 @@
-"""Every command-line stage answers ``--help`` (draccus hands field docstrings to argparse)."""
+"""Every command-line stage answers ``--help`` with its options and their docstrings."""
 
 import importlib
+import sys
 
-import draccus
 import pytest
 
 CONFIGS = [
@@ -17,24 +17,33 @@ CONFIGS = [
     ("evaluation.bench", "BenchConfig"),
     ("evaluation.learner_bench", "LearnerBenchConfig"),
     ("evaluation.intervention_probe", "ProbeConfig"),
-    ("evaluation.traffic_breakdown", "BreakdownConfig"),
     ("evaluation.perception_bound", "PerceptionBoundConfig"),
-    ("evaluation.road_user_probe", "RoadUserProbeConfig"),
-    ("evaluation.learnability", "LearnabilityConfig"),
-    ("evaluation.failure_overlap", "OverlapConfig"),
+    ("lab.learnability", "LearnabilityConfig"),
     ("evaluation.visualize", "VisualizeConfig"),
     ("scenarios.drive", "DriveConfig"),
 ]
 
 
 @pytest.mark.parametrize(("module", "name"), CONFIGS)
-def test_help_lists_every_option(module, name, capsys):
-    config_class = getattr(importlib.import_module(module), name)
-    with pytest.raises(SystemExit) as exit_:
-        draccus.parse(config_class=config_class, args=["--help"])
+def test_the_stages_entry_point_answers_help_with_its_configs_options(module, name, capsys):
+    """``main`` (as ``python -m <module> --help`` runs it) parses this config: its help shows
+    the first field's option and the start of its docstring."""
+    from draccus.wrappers.docstring import get_attribute_docstring
+
+    stage = importlib.import_module(module)
+    config_class = getattr(stage, name)
+    first = next(iter(config_class.__dataclass_fields__))
+    words = get_attribute_docstring(config_class, first).docstring_below.split()[:3]
+    argv = sys.argv
+    sys.argv = [module, "--help"]
+    try:
+        with pytest.raises(SystemExit) as exit_:
+            stage.main()
+    finally:
+        sys.argv = argv
     assert exit_.value.code == 0
-    text = capsys.readouterr().out
-    assert all(f"--{field}" in text for field in config_class.__dataclass_fields__)
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"--{first}" in text and " ".join(words) in text, (first, words)
 
 
 @pytest.mark.parametrize(("module", "name"), CONFIGS)

@@ -40,7 +40,7 @@ def test_evaluate_a_checkpoint_that_is_not_there(tmp_path):
 
 def test_evaluate_zero_episodes(tmp_path):
     line = one_line_error("evaluation.evaluate", f"--checkpoint={tmp_path}", "--episodes=0")
-    assert "--episodes >= 1" in line
+    assert "--episodes in [1, " in line and "got 0" in line
 
 
 def test_pretrain_on_a_missing_dataset(tmp_path):

@@ -14,8 +14,9 @@ from guides import SessionEnded, SurrogateConfig, SurrogateHuman
 from guides.display import YOU
 from guides.gamepad import PROFILES, Axis, GamepadGuide
 from guides.keyboard import KeyboardGuide
+from pipeline.record import RecordConfig
 from pipeline.rollout import run_episode
-from pipeline.session import make_guide
+from pipeline.session import guide_of, make_guide
 from scenarios.experts import OvertakeExpert
 
 
@@ -76,28 +77,23 @@ def test_a_surrogate_that_labels_every_step_says_what_its_expert_would_do(overta
     assert labelling.settings == {"label_every_step": True} and silent.settings == {}
 
 
-def test_perturbed_demonstrations_drive_a_held_action_and_keep_the_experts_label(overtake):
-    config = SurrogateConfig(action_noise=0.0, perturbation_rate=0.2, perturbation_steps=4)
+def test_each_episodes_noise_is_its_own_stream_after_one_spent_draw(overtake):
+    """Episode k's noise is the stream (seed, k) after its first draw, which is spent (it once
+    decided a tired surrogate's willingness): drawing it keeps every recorded dataset and run
+    reproducible, and an episode's noise does not depend on the episodes before it."""
+    config = SurrogateConfig(seed=7)
     guide = SurrogateHuman("overtake", config)
     expert = OvertakeExpert(perception=guide.expert.perception)
-    decisions = []
-    for _ in range(60):
-        wanted = np.asarray(expert(overtake), np.float32)
-        decision = guide(overtake, None)
-        np.testing.assert_allclose(decision.label, wanted, atol=1e-6)  # the label is the expert's
-        assert decision.takeover
-        decisions.append(decision)
-        overtake.step(decision.action)
-    reasons = [d.reason for d in decisions]
-    assert "perturbation" in reasons and "demonstration" in reasons
-    first = reasons.index("perturbation")
-    held = [d.action for d in decisions[first : first + 4]]
-    assert reasons[first : first + 4] == ["perturbation"] * 4
-    assert all(np.array_equal(a, held[0]) for a in held)  # one action, held for its steps
-    assert not np.allclose(held[0], decisions[first].label, atol=0.05)
-    assert guide.settings == {"perturbation_rate": 0.2, "perturbation_steps": 4}
-    plain = SurrogateHuman("overtake", SurrogateConfig(action_noise=0.0))
-    assert all(plain(overtake, None).reason == "demonstration" for _ in range(30))
+    wanted = np.asarray(expert(overtake), np.float32)
+    for episode in (3, 0, 3):
+        guide.reset(episode)
+        stream = np.random.default_rng([7, episode])
+        stream.uniform()
+        expected = [np.clip(wanted + stream.normal(0.0, 0.05, 1), -1, 1) for _ in range(5)]
+        driven = [guide(overtake, None) for _ in range(5)]
+        assert all(d.reason == "demonstration" for d in driven)
+        np.testing.assert_allclose([d.action for d in driven], expected, atol=1e-6)
+        np.testing.assert_allclose(driven[0].label, wanted, atol=1e-6)  # labelled without noise
 
 
 @pytest.mark.parametrize("bias", [0.25, -0.25])
@@ -133,11 +129,12 @@ def test_a_lane_change_is_not_danger_but_drifting_off_the_road_is(bias):
     assert takeovers and takeovers[0] == "danger"
 
 
-def test_tired_surrogate_stops_intervening(overtake):
-    guide = SurrogateHuman("overtake", SurrogateConfig(fatigue=0.0))
-    guide.reset(episode=3)
-    for _ in range(6):
-        assert not guide(overtake, np.array([1.0], np.float32)).takeover
+def test_the_surrogate_takes_over_in_every_episode(overtake):
+    """It never tires: a disagreeing agent is taken over however many episodes came before."""
+    guide = SurrogateHuman("overtake", SurrogateConfig(ttc_threshold=0.0))
+    guide.reset(episode=50)
+    decisions = [guide(overtake, np.array([1.0], np.float32)) for _ in range(6)]
+    assert any(d.takeover and d.reason == "disagreement" for d in decisions)
 
 
 def test_keyboard_takes_over_while_a_key_is_held(overtake):
@@ -259,6 +256,9 @@ def test_make_guide_names_the_persons_guide_and_its_settings():
     wheel = make_guide("left_turn", "g29", realtime_factor=0.5)
     assert wheel.kind == "gamepad" and wheel.realtime and wheel.profile is PROFILES["g29"]
     assert wheel.settings == {"realtime_factor": 0.5, "profile": "g29"}
+    assert make_guide("overtake", "gamepad").profile is PROFILES["gamepad"]
+    recorded = guide_of(RecordConfig(scenario="left_turn", guide="g29", countdown=0))
+    assert recorded.profile is PROFILES["g29"] and recorded.countdown == 0  # the stage's config
     keyboard = make_guide("overtake", "keyboard")
     assert keyboard.settings == {"realtime_factor": 1.0, "ramp": 0.34}
     assert not make_guide("overtake", "surrogate").realtime
@@ -330,13 +330,6 @@ def test_the_surrogates_expert_decides_from_the_configured_perception():
     assert SurrogateHuman("overtake").expert.perception == "camera"
     with pytest.raises(ValueError, match="perception must be one of"):
         SurrogateHuman("left_turn", SurrogateConfig(perception="lidar"))
-
-
-def test_perturbations_outside_their_range_are_refused_in_one_line():
-    with pytest.raises(ValueError, match=r"perturbation_rate must be in \[0, 1\], got 1.5"):
-        SurrogateHuman("left_turn", SurrogateConfig(perturbation_rate=1.5))
-    with pytest.raises(ValueError, match="perturbation_steps must be at least 1, got 0"):
-        SurrogateHuman("left_turn", SurrogateConfig(perturbation_rate=0.1, perturbation_steps=0))
 
 
 def _takeover_reasons(config: SurrogateConfig, pedal: float, steps: int = 60) -> list[str]:

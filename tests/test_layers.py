@@ -1,7 +1,8 @@
 """The layers point one way, read from the source's imports (module level and inside functions).
 
-scenarios -> guides -> policies -> pipeline -> evaluation, where each may use the ones before it
-except that policies know no simulator or guide: they learn from arrays.
+scenarios -> guides -> policies -> pipeline -> evaluation -> lab, where each may use the ones
+before it except that policies know no simulator or guide: they learn from arrays. ``lab`` (the
+research probes no stage or study runs) is on top: nothing of the product imports it.
 """
 
 from __future__ import annotations
@@ -12,13 +13,14 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("scenarios", "guides", "policies", "pipeline", "evaluation")
+PACKAGES = ("scenarios", "guides", "policies", "pipeline", "evaluation", "lab")
 FORBIDDEN = {
-    "scenarios": {"guides", "policies", "pipeline", "evaluation"},
-    "guides": {"policies", "pipeline", "evaluation"},
-    "policies": {"scenarios", "guides", "pipeline", "evaluation"},
-    "pipeline": {"evaluation"},
-    "evaluation": set(),
+    "scenarios": {"guides", "policies", "pipeline", "evaluation", "lab"},
+    "guides": {"policies", "pipeline", "evaluation", "lab"},
+    "policies": {"scenarios", "guides", "pipeline", "evaluation", "lab"},
+    "pipeline": {"evaluation", "lab"},
+    "evaluation": {"lab"},
+    "lab": set(),
 }
 
 
@@ -91,3 +93,11 @@ def test_the_check_finds_an_import_inside_a_function(tmp_path):
     found = project_imports(copy)
     assert "pipeline.replay" in found
     assert {t.split(".")[0] for t in found} & FORBIDDEN["policies"] == {"pipeline"}
+
+
+def test_every_package_is_a_layer():
+    """A new top-level package is placed in the layers (and shipped) before it is used."""
+    found = {p.parent.name for p in ROOT.glob("*/__init__.py")} - {"tests"}
+    assert found == set(PACKAGES), found
+    shipped = (ROOT / "pyproject.toml").read_text()
+    assert all(f'"{package}*"' in shipped for package in PACKAGES)

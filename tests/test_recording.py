@@ -113,19 +113,6 @@ def test_the_guides_labels_round_trip_and_older_datasets_load_without_them(tmp_p
     np.testing.assert_array_equal(old.action, data.action)
 
 
-def test_perturbed_demonstrations_store_the_perturbation_as_action_and_the_expert_as_label(
-    tmp_path,
-):
-    root = tmp_path / "perturbed"
-    perturbed = SurrogateConfig(action_noise=0.0, perturbation_rate=0.1, perturbation_steps=5)
-    record(RecordConfig(scenario="overtake", episodes=1, dataset=str(root), surrogate=perturbed))
-    data = load_transitions(root)
-    moved = np.abs(data.action - data.guide_action).max(axis=1) > 1e-6
-    assert data.is_labelled.all() and data.is_intervention.all()
-    assert 0 < moved.sum() < len(data), "some steps perturbed, the others the expert's own"
-    assert "perturbed: rate 0.1, 5 steps" in (root / "README.md").read_text()
-
-
 def test_append_and_schema_mismatch(tmp_path):
     root = tmp_path / "demos"
     record(RecordConfig(scenario="overtake", episodes=1, dataset=str(root)))

@@ -1,7 +1,7 @@
 """What a learner can read from the frames: the demonstrator's targets, fitted from pixels and
 from an object list.
 
-    python -m evaluation.learnability --scenario=left_turn --episodes=100 --held_out=20
+    python -m lab.learnability --scenario=left_turn --episodes=100 --held_out=20
 
 The surrogate human demonstrates (as ``make record`` does: training density, no blind spot) on
 ``episodes`` training and ``held_out`` other episodes. At every step it keeps both policy states
@@ -69,7 +69,7 @@ class LearnabilityConfig:
     """Gradient steps per fit (behaviour cloning's default)."""
     threads: int = 2
     """torch CPU threads."""
-    out: str = "outputs/eval/learnability"
+    out: str = "outputs/lab/learnability"
     """Folder for metrics.json."""
 
 
@@ -138,10 +138,12 @@ def fit(learner: str, scenario: str, train: dict, y: np.ndarray, steps: int, see
 
 
 def explained_variance(prediction: np.ndarray, y: np.ndarray) -> float:
+    """1 - MSE / Var(y): 1 for a perfect fit, 0 for predicting the mean, below 0 for worse."""
     return float(1.0 - np.mean((prediction - y) ** 2) / max(float(np.var(y)), 1e-12))
 
 
 def subset(data: dict, size: int, seed: int) -> dict:
+    """At most ``size`` rows drawn without replacement: the training fit is scored on these."""
     rows = np.random.default_rng(seed).permutation(len(data["action"]))[:size]
     return {k: v[rows] for k, v in data.items()}
 
@@ -203,6 +205,7 @@ def learnability(config: LearnabilityConfig) -> dict:
 
 
 def format_table(result: dict) -> str:
+    """The explained variances as a markdown table, one row per target."""
     learners = [k for k in LEARNERS if any(k in row for row in result["by_target"].values())]
     header = " | ".join(f"{k}: train / held-out EV" for k in learners)
     lines = [f"| target | {header} |", "|---" * (1 + len(learners)) + "|"]
