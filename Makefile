@@ -39,7 +39,7 @@ reproduce: install
 ## make report RUNS=outputs/study-quick OUT=reports/study-quick
 RUNS ?= outputs
 report: install
-	$(PY) -m evaluation.report --runs=$(RUNS) --out=$(if $(filter command line,$(origin OUT)),$(OUT),reports/latest)
+	$(PY) -m evaluation.report --runs=$(RUNS) --protocol=$(PROTOCOL) --out=$(if $(filter command line,$(origin OUT)),$(OUT),reports/latest)
 
 ## Both scenarios driven by the scripted expert (what make demo was before the pipeline existed).
 expert-demo: install
@@ -99,8 +99,10 @@ finetune: install
 SEEDS ?= 3
 BLIND_SPOT ?= road_users
 VIDEOS ?= 0
+## PROTOCOL=validation: the validation seeds, for experiments (the test seeds are for reported tables).
+PROTOCOL ?= test
 evaluate: install
-	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) --blind_spot=$(BLIND_SPOT) --videos=$(VIDEOS) --device=$(DEVICE) \
+	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) --blind_spot=$(BLIND_SPOT) --protocol=$(PROTOCOL) --videos=$(VIDEOS) --device=$(DEVICE) \
 		$(if $(filter command line,$(origin OUT)),--out=$(OUT))
 
 ## Watch a dataset's episodes: an MP4 and a PNG per episode (docs/videos.md); EPISODE empty: all.

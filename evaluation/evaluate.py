@@ -2,15 +2,19 @@
 
     python -m evaluation.evaluate --checkpoint=outputs/overtake/pta-bc --episodes=50 --seeds=3 \
         --out=outputs/eval/overtake-pta-bc
+    python -m evaluation.evaluate --checkpoint=... --protocol=validation   # for experiments
 
 No human guidance; traffic density drawn per episode in [0.6, 0.8] of training; a blind spot in
-the camera; reset seeds from ``pipeline.protocol.evaluation_seeds``, disjoint from every training
-seed. Writes ``episodes.csv`` (one row per episode, with the smoothness the paper's histograms
-use) and ``metrics.json`` (per evaluation seed, and mean +- std across them); with ``--videos=n``,
-videos of the first n failed and the first n successful episodes into ``videos/``
-(``evaluation.visualize``). With ``--same_as=<an earlier test's folder>`` a policy whose weights
-equal the one tested there, under the same protocol, takes that test's episodes instead of
-driving them again (the protocol is deterministic).
+the camera; reset seeds from ``pipeline.protocol.evaluation_seeds``, disjoint from every
+training seed. ``--protocol`` picks the episodes: ``test`` (the default, fresh seeds kept for
+the reported tables) or ``validation`` (seeds of their own, for experiments and design
+decisions: what is chosen on them is not tested on them). Writes ``episodes.csv`` (one row per
+episode, with the smoothness the paper's histograms use) and ``metrics.json`` (per evaluation
+seed, and mean +- std across them); with ``--videos=n``, videos of the first n failed and the
+first n successful episodes into ``videos/`` (``evaluation.visualize``). With ``--same_as=<an
+earlier test's folder>`` a policy whose weights equal the one tested there, under the same
+protocol, takes that test's episodes instead of driving them again (the protocol is
+deterministic).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from pipeline.protocol import (
     evaluation_densities,
     evaluation_seeds,
     protocol_blind_spot,
+    protocol_named,
 )
 from policies.checkpoint import load_policy, weights_digest
 from policies.device import resolve_device
@@ -48,6 +53,10 @@ class EvaluateConfig:
     """Test episodes per evaluation seed (the paper - 50)."""
     seeds: int = 3
     """Evaluation seeds; each gets its own disjoint block of reset seeds and densities."""
+    protocol: str = "test"
+    """Whose episodes - test (reset seeds from 2,000,000, only for reported tables) or
+    validation (from 1,000,000, for experiments and probes; the seeds of every test up to
+    commit 823f152)."""
     density_low: float = 0.6
     """Lowest traffic density, as a fraction of training (the paper - 0.6)."""
     density_high: float = 0.8
@@ -68,7 +77,7 @@ class EvaluateConfig:
     episodes are copied as this test's (naming it in ``same_as``) instead of driven again."""
 
 
-PROTOCOL_FIELDS = ("episodes", "seeds", "density_low", "density_high", "blind_spot")
+PROTOCOL_FIELDS = ("protocol", "episodes", "seeds", "density_low", "density_high", "blind_spot")
 """The settings two tests must share to have the same episodes (with the scenario and weights)."""
 
 
@@ -81,7 +90,9 @@ def default_out(checkpoint: str) -> str:
 
 
 def evaluate(config: EvaluateConfig) -> dict:
+    """Drive the checkpoint through the protocol's episodes; write and return its metrics."""
     check_test_size(config.episodes, config.seeds)
+    protocol_named(config.protocol)
     if config.out is None:
         config.out = default_out(config.checkpoint)
     blind_spot = protocol_blind_spot(config.blind_spot, config.density_low, config.density_high)
@@ -106,18 +117,22 @@ def evaluate(config: EvaluateConfig) -> dict:
         if recorder is not None:
             recorder.context = f"eval{seed}_"
         densities = evaluation_densities(
-            seed, config.episodes, config.density_low, config.density_high
+            seed, config.episodes, config.density_low, config.density_high, config.protocol
         )
+        reset_seeds = evaluation_seeds(seed, config.episodes, config.protocol)
         seed_rows = evaluate_policy(
             actor,
             scenario,
-            evaluation_seeds(seed, config.episodes),
+            reset_seeds,
             densities=densities,
             blind_spot=blind_spot,
             observer=recorder,
         )
         rows += [{"evaluation_seed": seed, **row} for row in seed_rows]
-        per_seed.append({"evaluation_seed": seed, **metrics(seed_rows)})
+        per_seed.append(
+            {"evaluation_seed": seed, "reset_seeds": [reset_seeds[0], reset_seeds[-1]],
+             **metrics(seed_rows)}
+        )  # fmt: skip
     if recorder is not None:
         recorder.close()
     keys = ("success_rate", "collision_rate", "distance_mean", "smoothness_mean", "return_mean")
@@ -202,8 +217,8 @@ def main() -> None:
     result = evaluate(config)
     pooled = result["pooled"]
     print(
-        f"{result['policy']} on {result['scenario']}, {pooled['episodes']} test episodes "
-        f"({config.seeds} seeds, density {config.density_low}-{config.density_high}, "
+        f"{result['policy']} on {result['scenario']}, {pooled['episodes']} {config.protocol} "
+        f"episodes ({config.seeds} seeds, density {config.density_low}-{config.density_high}, "
         f"blind spot {config.blind_spot}): collision {pooled['collision_rate']:.0%}, success "
         f"{pooled['success_rate']:.0%}, route-off {pooled['route_off_rate']:.0%}, wrong "
         f"destination {pooled['wrong_destination_rate']:.0%}, distance "

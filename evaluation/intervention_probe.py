@@ -13,13 +13,13 @@ the one kept at each checkpoint (``snapshots/episode-NNNN``), and draws the curv
 before its warm-up ends) is not driven again: the episodes are fixed, so its counts are that
 one's (``same_as``).
 
-A fine-tuning run counts its interventions on a new episode each time (reset seed
-``1000 * (seed + 1) + k``), so a window's mean mixes the policy's progress with how hard those
-episodes were. The probe drives every checkpoint through one fixed set of episodes (unseen reset
-seeds, training density) under the surrogate's rule, as fine-tuning does but without learning
-and, by default, without the agent's exploration noise (the policy as tested), and counts the
-interventions by reason. Surrogate only: the numbers are a scripted stand-in's, not a
-person's.
+A fine-tuning run counts its interventions on a new episode each time (reset seed ``1000 * (seed
++ 1) + k``), so a window's mean mixes the policy's progress with how hard those episodes were.
+The probe drives every checkpoint through one fixed set of episodes (unseen reset seeds of the
+validation protocol, at training density, no blind spot) under the surrogate's rule, as
+fine-tuning does but without learning and, by default, without the agent's exploration noise
+(the policy as tested), and counts the interventions by reason. Surrogate only: the numbers are
+a scripted stand-in's, not a person's.
 """
 
 from __future__ import annotations
@@ -49,7 +49,9 @@ from policies.device import resolve_device
 from scenarios import ENV_IDS
 
 PROBE_SEED = 90
-"""Evaluation-seed block of the probe's episodes: unseen in training, apart from the tests'."""
+"""Evaluation-seed block of the probe's episodes: the validation protocol's block 90 (reset
+seeds 1,900,000 on), unseen in training, apart from the blocks of the tests (0-2) and from the
+test protocol's seeds altogether."""
 
 
 @dataclass
@@ -119,7 +121,7 @@ def probe(config: ProbeConfig) -> list[dict]:
         raise ValueError("give --checkpoints='[path, ...]' or --run=<fine-tuning run folder>")
     torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
-    seeds = evaluation_seeds(PROBE_SEED, config.episodes)
+    seeds = evaluation_seeds(PROBE_SEED, config.episodes, "validation")
     rule = surrogate_rule(config)
     results = []
     probed: dict[str, dict] = {}

@@ -1,9 +1,10 @@
-"""What a driver reaches under the test protocol knowing only what the camera shows.
+"""What a driver reaches under the evaluation protocol knowing only what the camera shows.
 
     python -m evaluation.perception_bound --scenario=overtake|left_turn --episodes=50 --seeds=3
 
-The scripted expert drives the test protocol's episodes (the reset seeds, densities and blind
-spot of ``make evaluate``, no guidance) once per perception: ``full`` knows every road user (the
+The scripted expert drives the validation protocol's episodes (the reset seeds, densities and
+blind spot of ``make evaluate PROTOCOL=validation``, no guidance; ``--protocol=test`` for the
+test protocol's, kept for reported tables) once per perception: ``full`` knows every road user (the
 demonstrator); ``camera`` decides from the road users the ego's camera frame shows at that
 step, as a policy on the current frames must. The expert is
 not a learned policy: the ``camera`` row is what good decisions on the frame's information
@@ -23,9 +24,11 @@ from pipeline.cli import one_line_errors
 from pipeline.policy_eval import drive_unguided, metrics
 from pipeline.protocol import (
     TEST_BLIND_SPOT,
+    check_test_size,
     evaluation_densities,
     evaluation_seeds,
     protocol_blind_spot,
+    protocol_named,
 )
 from scenarios import ENV_IDS
 from scenarios.experts import PERCEPTIONS, make_expert
@@ -70,6 +73,8 @@ class PerceptionBoundConfig:
     """Test episodes per evaluation seed (the protocol's 50)."""
     seeds: int = 3
     """Evaluation seeds (the same reset seeds and densities as ``make evaluate``)."""
+    protocol: str = "validation"
+    """Whose episodes - validation (for probes, whose findings steer the design) or test."""
     density_low: float = 0.6
     """Lowest test density, as a fraction of training."""
     density_high: float = 0.8
@@ -100,6 +105,9 @@ class _ExpertAgent:
 
 
 def perception_bound(config: PerceptionBoundConfig) -> dict:
+    """Drive the protocol's episodes with the expert once per perception; write the results."""
+    check_test_size(config.episodes, config.seeds)
+    protocol_named(config.protocol)
     blind_spot = protocol_blind_spot(config.blind_spot, config.density_low, config.density_high)
     if config.scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {config.scenario!r}; choose one of {sorted(ENV_IDS)}")
@@ -121,9 +129,9 @@ def perception_bound(config: PerceptionBoundConfig) -> dict:
             seed_rows = drive_unguided(
                 expert_agent,
                 config.scenario,
-                evaluation_seeds(seed, config.episodes),
+                evaluation_seeds(seed, config.episodes, config.protocol),
                 evaluation_densities(
-                    seed, config.episodes, config.density_low, config.density_high
+                    seed, config.episodes, config.density_low, config.density_high, config.protocol
                 ),
                 blind_spot,
                 desc=f"expert, perception {perception}, evaluation seed {seed}",

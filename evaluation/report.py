@@ -9,9 +9,17 @@ It finds, anywhere under ``--runs``:
 - test results of either (a ``metrics.json`` written by ``make evaluate``; its ``checkpoint``
   names the run it tested).
 
-and writes ``report.md`` with the PNG figures beside it. Table II pools each method's test
-episodes per (training run, evaluation seed) unit and gives mean and a 95% t-interval across
-units. Nothing here runs a policy: what is not on disk is reported missing, never estimated.
+and writes ``report.md`` with the PNG figures beside it. Table II takes the tests of one protocol
+(``--protocol``: test, the default, or validation; ``pipeline.protocol.PROTOCOLS``) and the
+training run as its unit: each run's test episodes (all its evaluation seeds) are pooled into one
+rate, and a method's mean and 95% t-interval run across its runs (a method with one run gets no
+interval and says so). ``table_ii.json`` keeps every run's unit, so that
+
+    python -m evaluation.report --from_units=docs/results/table_ii.json --protocol=validation \
+        --out=docs/results
+
+rebuilds Table II and the ordering check from it alone. Nothing here runs a policy: what is not
+on disk is reported missing, never estimated.
 """
 
 from __future__ import annotations
@@ -28,27 +36,19 @@ import draccus
 import matplotlib
 import numpy as np
 
-from pipeline.protocol import TEST_BLIND_SPOT
+from pipeline.protocol import PROTOCOLS, TEST_BLIND_SPOT, protocol_named
+from pipeline.recipes import BASELINES, METHODS, PAPER_NAMES, TABLE_ROWS, actor_kind
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from pipeline.cli import one_line_errors
 
-BASELINE_KINDS = ("cnn", "pooled")
-"""Actor kinds without a Transformer: a behaviour-cloning run of one is BC, of the others TEBC."""
-METHOD_ORDER = ("td3", "rlfd", "hug-rl", "bc", "tebc", "pa-rlhg", "pta-rl", "pta-rlhg")
-"""Table II's row order."""
-METHOD_NAMES = {
-    "td3": "Vanilla-RL (TD3)",
-    "rlfd": "RLfD",
-    "hug-rl": "Hug-RL",
-    "bc": "BC",
-    "tebc": "TEBC",
-    "pa-rlhg": "PA-RLHG",
-    "pta-rl": "PTA-RL",
-    "pta-rlhg": "PTA-RLHG",
-}
+BASELINE_KINDS = tuple(actor_kind(BASELINES["bc"].policy, o) for o in ("frames", "objects"))
+"""BC's actor kinds (no Transformer): a behaviour-cloning run of one is BC, of the others TEBC."""
+UNRECORDED_PROTOCOL = "validation"
+"""The protocol of a test whose metrics.json names none: every test up to commit 823f152 ran on
+the reset seeds and densities that now form the validation protocol."""
 SCENARIOS = ("overtake", "left_turn")
 PAPER_TABLE_II = {
     # method: {scenario: (collision %, success %, distance mean m, distance std m)}; CARLA.
@@ -79,6 +79,12 @@ class ReportConfig:
     """Report heading."""
     profile: str | None = None
     """Study profile named in the report (default - read from ``study.json`` under ``runs``)."""
+    protocol: str = "test"
+    """Whose tests Table II and the ordering check take - test (the reported tables) or
+    validation (experiments; the tests up to commit 823f152)."""
+    from_units: str | None = None
+    """A table_ii.json with per-run units - rebuild Table II, ordering.json and the Table II
+    section of the report.md in ``out`` from it alone (``runs`` is not read)."""
 
 
 @dataclass
@@ -169,20 +175,20 @@ def t95(dof: float) -> float:
     return T95[whole - 1] if whole <= len(T95) else 1.96 + 2.4 / whole
 
 
-def t_interval(values: list[float]) -> tuple[float, float]:
-    """Mean and half-width of the 95% t-interval (0 with one value)."""
+def t_interval(values: list[float]) -> tuple[float, float | None]:
+    """Mean and half-width of the 95% t-interval (None with one value: no spread to measure)."""
     mean = float(np.mean(values))
     if len(values) < 2:
-        return mean, 0.0
+        return mean, None
     return mean, float(t95(len(values) - 1) * np.std(values, ddof=1) / math.sqrt(len(values)))
 
 
-def difference_interval(a: list[float], b: list[float]) -> tuple[float, float]:
-    """Mean of ``a`` minus mean of ``b`` and the half-width of Welch's 95% interval on it (0
-    when either side has one value or neither varies)."""
+def difference_interval(a: list[float], b: list[float]) -> tuple[float, float | None]:
+    """Mean of ``a`` minus mean of ``b`` and the half-width of Welch's 95% interval on it (None
+    when either side has one value; 0 when neither side varies)."""
     diff = float(np.mean(a) - np.mean(b))
     if len(a) < 2 or len(b) < 2:
-        return diff, 0.0
+        return diff, None
     va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
     if va + vb == 0:
         return diff, 0.0
@@ -195,44 +201,94 @@ def blind_spot_of(test: dict) -> str:
     return str(test["protocol"].get("blind_spot", "none"))
 
 
+def protocol_of(test: dict) -> str:
+    """The protocol a test ran under (validation or test; see :data:`UNRECORDED_PROTOCOL`)."""
+    return str(test["protocol"].get("protocol", UNRECORDED_PROTOCOL))
+
+
 def _mode_order(mode: str) -> tuple[bool, str]:
     return (mode != TEST_BLIND_SPOT, mode)
 
 
-def table_ii(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT) -> dict:
-    """method -> scenario -> pooled test metrics with 95% intervals across seed units, from the
-    tests under one blind-spot mode (default: the protocol's)."""
+def pooled_distance(parts: list[dict]) -> tuple[float, float]:
+    """Mean and std of the survival distance over every episode of ``parts`` (each with its
+    ``episodes``, ``distance_mean`` and ``distance_std``): the paper's ± on distance."""
+    weights = [p["episodes"] for p in parts]
+    mean = float(np.average([p["distance_mean"] for p in parts], weights=weights))
+    square = [p["distance_std"] ** 2 + p["distance_mean"] ** 2 for p in parts]
+    return mean, math.sqrt(max(float(np.average(square, weights=weights)) - mean**2, 0.0))
+
+
+def run_unit(run: Run, tests: list[dict]) -> dict:
+    """One training run's unit of Table II: the episodes of all its ``tests`` (every evaluation
+    seed) pooled into one success and one collision rate (%), and their distance."""
+    parts = [t["pooled"] for t in tests]
+    episodes = [p["episodes"] for p in parts]
+    distance_mean, distance_std = pooled_distance(parts)
+    return {
+        "run": run.folder.name,
+        "seed": run.seed,
+        "episodes": int(sum(episodes)),
+        **{key: 100 * float(np.average([p[key] for p in parts], weights=episodes))
+           for key in ("success_rate", "collision_rate")},
+        "distance_mean": distance_mean,
+        "distance_std": distance_std,
+    }  # fmt: skip
+
+
+def cell_from_units(
+    units: list[dict], protocol: str, distance: tuple[float, float] | None = None
+) -> dict:
+    """A Table II cell from its runs' units: success and collision as mean and 95% t-interval
+    across runs (``ci95`` None with one run), distance as mean and std over all the episodes
+    (from the units, or ``distance`` where they carry none)."""
+    cell: dict = {
+        "protocol": protocol,
+        "runs": len(units),
+        "episodes": int(sum(u["episodes"] for u in units)),
+        "run_units": units,
+    }
+    for key in ("collision_rate", "success_rate"):
+        mean, half = t_interval([u[key] for u in units])
+        cell[key] = {"mean": mean, "ci95": half}
+    if all("distance_mean" in u for u in units):
+        distance = pooled_distance(units)
+    if distance is None:
+        raise ValueError("the run units carry no distance and none was given")
+    cell["distance_mean"], cell["distance_std"] = distance
+    return cell
+
+
+def table_ii(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT, protocol: str = "test") -> dict:
+    """method -> scenario -> Table II cell, from the tests under one protocol and blind-spot
+    mode (default: the test protocol's), a unit per training run."""
     units: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for run in runs:
-        for test in run.tests:
-            if blind_spot_of(test) == blind_spot:
-                units[(run.method, run.scenario)] += test["per_seed"]
+        tests = [t for t in run.tests
+                 if blind_spot_of(t) == blind_spot and protocol_of(t) == protocol]  # fmt: skip
+        if tests:
+            units[(run.method, run.scenario)].append(run_unit(run, tests))
     table: dict = defaultdict(dict)
-    for (method, scenario), per_seed in units.items():
-        cell = {
-            "units": len(per_seed),
-            "episodes": int(sum(u["episodes"] for u in per_seed)),
-            "success_units": [100 * u["success_rate"] for u in per_seed],
-        }
-        for key, scale in (("collision_rate", 100), ("success_rate", 100), ("distance_mean", 1)):
-            mean, half = t_interval([u[key] * scale for u in per_seed])
-            cell[key] = {"mean": mean, "ci95": half}
-        # the paper's +- on distance is the spread of episodes, pooled over the units
-        spread = [u["distance_std"] ** 2 + u["distance_mean"] ** 2 for u in per_seed]
-        weights = [u["episodes"] for u in per_seed]
-        mean_sq = float(np.average(spread, weights=weights))
-        pooled_mean = float(np.average([u["distance_mean"] for u in per_seed], weights=weights))
-        cell["distance_std"] = math.sqrt(max(mean_sq - pooled_mean**2, 0.0))
-        table[method][scenario] = cell
+    for (method, scenario), found in sorted(units.items()):
+        found.sort(key=lambda u: (u["seed"], u["run"]))
+        table[method][scenario] = cell_from_units(found, protocol)
     return dict(table)
 
 
 def _ordered(methods) -> list[str]:
-    known = [m for m in METHOD_ORDER if m in methods]
+    known = [m for m in TABLE_ROWS if m in methods]
     return known + sorted(set(methods) - set(known))
 
 
+def _interval(metric: dict) -> str:
+    """``mean ± half-width``, or the mean marked as one run's."""
+    if metric["ci95"] is None:
+        return f"{metric['mean']:.1f} (n = 1 run)"
+    return f"{metric['mean']:.1f} ± {metric['ci95']:.1f}"
+
+
 def table_markdown(table: dict) -> str:
+    """Table II in the paper's layout: a row per method, Coll., Succ. and Dis. per scenario."""
     scenarios = [s for s in SCENARIOS if any(s in row for row in table.values())]
     head = "| Method | " + " | ".join(
         f"{s} Coll. (%) | {s} Succ. (%) | {s} Dis. (m)" for s in scenarios
@@ -245,35 +301,51 @@ def table_markdown(table: dict) -> str:
             if cell is None:
                 cells += ["not run"] * 3
                 continue
-            c, s, d = cell["collision_rate"], cell["success_rate"], cell["distance_mean"]
-
-            def interval(metric: dict, units: int = cell["units"]) -> str:
-                return f"{metric['mean']:.1f}" + (f" ± {metric['ci95']:.1f}" if units > 1 else "")
-
             cells += [
-                interval(c),
-                interval(s),
-                f"{d['mean']:.1f} ± {cell['distance_std']:.1f}",
+                _interval(cell["collision_rate"]),
+                _interval(cell["success_rate"]),
+                f"{cell['distance_mean']:.1f} ± {cell['distance_std']:.1f}",
             ]
-        lines.append(f"| {METHOD_NAMES.get(method, method)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {PAPER_NAMES.get(method, method)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-GUIDED = ("pta-rlhg", "pa-rlhg", "hug-rl")
-UNGUIDED = ("td3", "rlfd", "pta-rl")
-BC_STARTS = {"pta-rlhg": "tebc", "pa-rlhg": "bc"}
+def units_markdown(table: dict) -> str:
+    """Each cell's runs: how many, their test episodes, and each run's success and collisions."""
+    lines = ["| Method | scenario | runs | test episodes | Succ. per run (%) | Coll. per run (%) |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for method in _ordered(table):
+        for scenario in (s for s in SCENARIOS if s in table[method]):
+            cell = table[method][scenario]
+            rates = {key: ", ".join(f"{u[key]:.1f}" for u in cell["run_units"])
+                     for key in ("success_rate", "collision_rate")}  # fmt: skip
+            lines.append(
+                f"| {PAPER_NAMES.get(method, method)} | {scenario} | {cell['runs']} | "
+                f"{cell['episodes']} | {rates['success_rate']} | {rates['collision_rate']} |"
+            )
+    return "\n".join(lines)
+
+
+GUIDED = tuple(m for m in TABLE_ROWS if m in METHODS and METHODS[m].guidance)
+UNGUIDED = tuple(m for m in TABLE_ROWS if m in METHODS and not METHODS[m].guidance)
+BC_STARTS = {m: METHODS[m].init for m in GUIDED if METHODS[m].pretrained}
 """The behaviour-cloning policy each pretrained guided method starts from."""
+
+
+def _success_units(cell: dict) -> list[float]:
+    return [u["success_rate"] for u in cell["run_units"]]
 
 
 def ordering(table: dict) -> list[dict]:
     """The paper's Table II ordering in test success, pair by pair per scenario: PTA-RLHG at or
     above every other method, each guided method above each unguided one, each pretrained
     guided method above its BC start. A pair is ``beyond_noise`` when Welch's 95% interval on
-    the difference across units excludes 0, ``paper_holds`` when the paper's own Table II keeps
-    it (not every pair does); pairs with a method not in ``table`` are left out."""
+    the difference across training runs excludes 0 (no interval - ``ci95`` None - where a side
+    has one run), ``paper_holds`` when the paper's own Table II keeps it (not every pair does);
+    pairs with a method not in ``table`` are left out."""
     claims = [
         ("PTA-RLHG at or above every other method", "pta-rlhg", m, True)
-        for m in METHOD_ORDER
+        for m in TABLE_ROWS
         if m != "pta-rlhg"
     ]
     claims += [("guided above unguided", g, u, False) for g in GUIDED for u in UNGUIDED]
@@ -285,14 +357,31 @@ def ordering(table: dict) -> list[dict]:
             first, second = table.get(a, {}).get(scenario), table.get(b, {}).get(scenario)
             if first is None or second is None:
                 continue
-            diff, half = difference_interval(first["success_units"], second["success_units"])
+            units = _success_units(first), _success_units(second)
+            diff, half = difference_interval(*units)
             holds = diff >= 0 if ties_hold else diff > 0
             paper = PAPER_TABLE_II[a][scenario][1] - PAPER_TABLE_II[b][scenario][1]
             pairs.append({"scenario": scenario, "claim": claim, "method": a, "other": b,
-                          "difference": diff, "ci95": half, "holds": bool(holds),
-                          "beyond_noise": bool(half > 0 and abs(diff) > half),
+                          "runs": [len(u) for u in units], "difference": diff, "ci95": half,
+                          "holds": bool(holds),
+                          "beyond_noise": bool(half is not None and half > 0 and abs(diff) > half),
                           "paper_holds": bool(paper >= 0 if ties_hold else paper > 0)})  # fmt: skip
     return pairs
+
+
+def _pair_text(pair: dict) -> str:
+    """``A - B: +d ± h`` and what it means (within noise, one run, the paper's own verdict)."""
+    names = [PAPER_NAMES.get(m, m) for m in (pair["method"], pair["other"])]
+    text = f"{names[0]} - {names[1]}: {pair['difference']:+.1f}"
+    if pair["ci95"] is None:
+        single = " and ".join(n for n, runs in zip(names, pair["runs"], strict=True) if runs < 2)
+        text += f", no interval ({single}: n = 1 run)"
+    else:
+        text += f" ± {pair['ci95']:.1f}" + ("" if pair["beyond_noise"] or not pair["ci95"]
+                                              else ", within noise")  # fmt: skip
+    if not pair["paper_holds"]:
+        text += ", fails in the paper too" if not pair["holds"] else ", fails in the paper"
+    return text
 
 
 def ordering_markdown(pairs: list[dict]) -> str:
@@ -300,31 +389,29 @@ def ordering_markdown(pairs: list[dict]) -> str:
     lines = ["| scenario | claim | holds | fails |", "|---|---|---|---|"]
     rows: dict[tuple[str, str], dict[bool, list[str]]] = defaultdict(lambda: defaultdict(list))
     for pair in pairs:
-        noise = "" if pair["beyond_noise"] or not pair["ci95"] else ", within noise"
-        if not pair["paper_holds"]:
-            noise += ", fails in the paper too" if not pair["holds"] else ", fails in the paper"
-        text = (f"{METHOD_NAMES[pair['method']]} - {METHOD_NAMES[pair['other']]}: "
-                f"{pair['difference']:+.1f} ± {pair['ci95']:.1f}{noise}")  # fmt: skip
-        rows[(pair["scenario"], pair["claim"])][pair["holds"]].append(text)
+        rows[(pair["scenario"], pair["claim"])][pair["holds"]].append(_pair_text(pair))
     for (scenario, claim), split in rows.items():
         held, failed = "; ".join(split[True]) or "-", "; ".join(split[False]) or "-"
         lines.append(f"| {scenario} | {claim} | {held} | {failed} |")
     return "\n".join(lines)
 
 
-def tests_markdown(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT) -> str:
-    """Each tested policy's pooled test result under one blind-spot mode, a row per policy, and
-    for a behaviour-cloned one the fraction of its held-out actions' variance it explains."""
+def tests_markdown(
+    runs: list[Run], blind_spot: str = TEST_BLIND_SPOT, protocol: str = "test"
+) -> str:
+    """Each tested policy's pooled test result under one protocol and blind-spot mode, a row
+    per policy, and for a behaviour-cloned one the fraction of its held-out actions' variance it
+    explains."""
     lines = ["| Method | scenario | seed | test episodes | Succ. (%) | Coll. (%) | Off route (%) "
              "| held-out var. expl. |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    rank = {m: k for k, m in enumerate(METHOD_ORDER)}
+    rank = {m: k for k, m in enumerate(TABLE_ROWS)}
     for run in sorted(runs, key=lambda r: (r.scenario, rank.get(r.method, 99), r.seed)):
         for test in run.tests:
-            if blind_spot_of(test) != blind_spot:
+            if blind_spot_of(test) != blind_spot or protocol_of(test) != protocol:
                 continue
             pooled = test["pooled"]
             lines.append(
-                f"| {METHOD_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
+                f"| {PAPER_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
                 f"{pooled['episodes']} | {100 * pooled['success_rate']:.1f} | "
                 f"{100 * pooled['collision_rate']:.1f} | {100 * pooled['route_off_rate']:.1f} | "
                 f"{'-' if run.held_out_explained is None else f'{run.held_out_explained:.3f}'} |"
@@ -391,7 +478,7 @@ def _paper_markdown(methods: list[str]) -> str:
         for scenario in SCENARIOS:
             c, s, d, sd = PAPER_TABLE_II[method][scenario]
             cells += [f"{c:.1f}", f"{s:.1f}", f"{d:.1f} ± {sd:.2f}"]
-        lines.append(f"| {METHOD_NAMES[method]} | " + " | ".join(cells) + " |")
+        lines.append(f"| {PAPER_NAMES[method]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -448,7 +535,7 @@ def figures(runs: list[Run], out: Path, config: ReportConfig) -> dict[str, list[
             made[scenario] += _intervention_curve(scenario, by_method, out, config)
         tested = [r for r in runs if r.scenario == scenario and r.tests]
         if tested:
-            made[scenario].append(_smoothness_histogram(scenario, tested, out))
+            made[scenario].append(_smoothness_histogram(scenario, tested, out, config.protocol))
     return dict(made)
 
 
@@ -460,7 +547,7 @@ def _training_curves(scenario, here, by_method, out: Path, config: ReportConfig)
         for method in _ordered(by_method):
             mean, std = _series(by_method[method], key, config.smooth)
             x = np.arange(len(mean))
-            ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
+            ax.plot(x, mean, label=PAPER_NAMES.get(method, method))
             ax.fill_between(x, mean - std, mean + std, alpha=0.2)
         tail = _unguided_from(here)
         if tail is not None:
@@ -489,12 +576,12 @@ def _final_episodes(scenario, by_method, out: Path, config: ReportConfig) -> str
 
     rewards = [pooled(m, "return") for m in methods]
     box.boxplot(rewards)
-    box.set_xticks(range(1, len(methods) + 1), [METHOD_NAMES.get(m, m) for m in methods])
+    box.set_xticks(range(1, len(methods) + 1), [PAPER_NAMES.get(m, m) for m in methods])
     box.set(ylabel="episode reward", title="final episodes: reward")
     distances = [np.mean(pooled(m, "distance")) for m in methods]
     spread = [np.std(pooled(m, "distance")) for m in methods]
     bars.bar(range(len(methods)), distances, yerr=spread, capsize=3)
-    bars.set_xticks(range(len(methods)), [METHOD_NAMES.get(m, m) for m in methods])
+    bars.set_xticks(range(len(methods)), [PAPER_NAMES.get(m, m) for m in methods])
     bars.set(ylabel="distance (m)", title="final episodes: distance")
     for ax in (box, bars):
         ax.tick_params(axis="x", labelrotation=45, labelsize=7)
@@ -512,7 +599,7 @@ def _intervention_curve(scenario, by_method, out: Path, config: ReportConfig) ->
     for method in guided:
         mean, std = _series(by_method[method], "interventions", config.smooth, guided_only=True)
         x = np.arange(len(mean))
-        ax.plot(x, mean, label=METHOD_NAMES.get(method, method))
+        ax.plot(x, mean, label=PAPER_NAMES.get(method, method))
         ax.fill_between(x, mean - std, mean + std, alpha=0.2)
     names = [
         _finish(
@@ -540,7 +627,7 @@ def _probe_curve(scenario, by_method, methods: list[str], out: Path) -> str:
         values = np.array([c[:length] for c in curves])
         x = [r["run_episode"] for r in by_method[method][0].probe[:length]]
         mean, std = values.mean(axis=0), values.std(axis=0)
-        ax.plot(x, mean, marker="o", label=METHOD_NAMES.get(method, method))
+        ax.plot(x, mean, marker="o", label=PAPER_NAMES.get(method, method))
         ax.fill_between(x, mean - std, mean + std, alpha=0.2)
     episodes = by_method[methods[0]][0].probe[0]["episodes"]
     ax.set_ylim(bottom=0)
@@ -558,20 +645,21 @@ def _probe_curve(scenario, by_method, methods: list[str], out: Path) -> str:
     )
 
 
-def _smoothness_histogram(scenario, tested: list[Run], out: Path) -> str:
-    """Fig. 8: the test episodes' mean |acceleration| per method."""
+def _smoothness_histogram(scenario, tested: list[Run], out: Path, protocol: str) -> str:
+    """Fig. 8: the test episodes' mean |acceleration| per method, under one protocol."""
     fig, ax = plt.subplots(figsize=(6, 3.6))
     tested_methods: dict[str, list[float]] = defaultdict(list)
     for run in tested:
         for test in run.tests:
-            tested_methods[run.method] += _smoothness(Path(test["folder"]))
+            if protocol_of(test) == protocol:
+                tested_methods[run.method] += _smoothness(Path(test["folder"]))
     for method in _ordered(tested_methods):
         ax.hist(
             tested_methods[method],
             bins=20,
             histtype="step",
             density=True,
-            label=METHOD_NAMES.get(method, method),
+            label=PAPER_NAMES.get(method, method),
         )
     axis = "lateral" if scenario == "overtake" else "longitudinal"
     return _finish(
@@ -615,7 +703,70 @@ def _profile(root: Path, given: str | None) -> str:
     return "none (runs made outside make reproduce)"
 
 
+TABLE_SECTION = "## Table II"
+"""The heading that opens report.md's Table II section (``--from_units`` rewrites it)."""
+TABLE_SECTION_END = ("### Each policy's test", "The paper's Table II (CARLA")
+"""What may follow the section: the per-policy table (made from the runs), or the paper's."""
+
+
+def table_section(
+    tables: dict, pairs: list[dict], protocol: str, rebuilt_by: str | None = None
+) -> list[str]:
+    """report.md's Table II section: the protocol, a table and its runs per blind-spot mode,
+    and the ordering check (``rebuilt_by``: the command that rebuilt it from run units)."""
+    about = PROTOCOLS[protocol]
+    lines = [
+        f"{TABLE_SECTION}: {protocol} protocol",
+        "",
+        *(
+            [f"Rebuilt from the per-run units of table_ii.json by `{rebuilt_by}`.", ""]
+            if rebuilt_by
+            else []
+        ),  # fmt: skip
+        f"The {protocol} protocol (`make evaluate PROTOCOL={protocol}`; reset seeds from "
+        f"{about.seed_base:,}, {about.about}): no guidance, traffic density 60-80% of training, "
+        "seeds disjoint from training and from the other protocol's, the camera's blind spot as "
+        "named. Coll. and Succ.: mean ± 95% t-interval across training runs, each run's test "
+        "episodes (all its evaluation seeds) pooled into one rate; a method with one run shows "
+        "its rate and *n = 1 run*, no interval. Dis.: mean ± std over the test episodes.",
+        "",
+    ]
+    if not tables:
+        lines += [f"No test results under the {protocol} protocol found "
+                  f"(`make evaluate PROTOCOL={protocol}`).", ""]  # fmt: skip
+    for mode, table in tables.items():
+        lines += [f"### Blind spot: {mode}", "", table_markdown(table), "",
+                  units_markdown(table), ""]  # fmt: skip
+    if pairs:
+        lines += [
+            f"### The paper's ordering, checked (blind spot: {TEST_BLIND_SPOT})",
+            "",
+            "Differences in test success (points): mean over one method's training runs minus "
+            "the other's, ± Welch's 95% interval across runs; *within noise* where the interval "
+            "holds 0; *no interval* where a side has one run; *fails in the paper* where the "
+            "paper's own Table II does not keep the pair.",
+            "",
+            ordering_markdown(pairs),
+            "",
+        ]
+    return lines
+
+
+def write_tables(out: Path, tables: dict) -> list[dict]:
+    """``table_ii.json`` (every cell with its run units) and ``ordering.json`` into ``out``;
+    returns the ordering's pairs."""
+    (out / "table_ii.json").write_text(json.dumps(tables, indent=2) + "\n")
+    pairs = ordering(tables.get(TEST_BLIND_SPOT, {}))
+    (out / "ordering.json").write_text(json.dumps(pairs, indent=2) + "\n")
+    return pairs
+
+
 def report(config: ReportConfig) -> Path:
+    """Write report.md, its figures, table_ii.json and ordering.json (``--from_units``: see
+    :func:`rebuild_from_units`); returns report.md's path."""
+    protocol_named(config.protocol)
+    if config.from_units:
+        return rebuild_from_units(config)
     root = Path(config.runs)
     if not root.is_dir():
         raise FileNotFoundError(f"--runs={root} is not a folder")
@@ -627,54 +778,22 @@ def report(config: ReportConfig) -> Path:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     # the protocol's blind spot first, the stress tests after it
-    modes = sorted({blind_spot_of(t) for r in runs for t in r.tests}, key=_mode_order)
-    tables = {mode: table_ii(runs, mode) for mode in modes}
+    tests = [t for r in runs for t in r.tests if protocol_of(t) == config.protocol]
+    modes = sorted({blind_spot_of(t) for t in tests}, key=_mode_order)
+    tables = {mode: table_ii(runs, mode, config.protocol) for mode in modes}
     made = figures(runs, out, config)
-    (out / "table_ii.json").write_text(json.dumps(tables, indent=2) + "\n")
-    pairs = ordering(tables.get(TEST_BLIND_SPOT, {}))
-    (out / "ordering.json").write_text(json.dumps(pairs, indent=2) + "\n")
+    pairs = write_tables(out, tables)
     lines = [
         f"# {config.title}",
         "",
         f"Made by `make report RUNS={root}` on {time.strftime('%Y-%m-%d')}; study profile: "
         f"**{_profile(root, config.profile)}**. Simulator: highway-env (the paper used CARLA).",
         "",
-        "## Table II: test results",
-        "",
-        "Test protocol (`make evaluate`): no guidance, traffic density 60-80% of training, "
-        "seeds disjoint from training, the camera's blind spot as named. Coll. and Succ.: mean "
-        "± 95% t-interval across (training run, evaluation seed) units (no interval with one "
-        "unit); Dis.: mean ± std over test episodes.",
-        "",
+        *table_section(tables, pairs, config.protocol),
     ]
-    if not tables:
-        lines += ["No test results found (run `make evaluate`).", ""]
-    for mode, table in tables.items():
-        lines += [f"### Blind spot: {mode}", "", table_markdown(table), ""]
-        lines += [
-            "| Method | scenario | units | test episodes |",
-            "|---|---|---|---|",
-            *[
-                f"| {METHOD_NAMES.get(m, m)} | {s} | {cell['units']} | {cell['episodes']} |"
-                for m in _ordered(table)
-                for s, cell in table[m].items()
-            ],
-            "",
-        ]
-    if pairs:
-        lines += [
-            f"### The paper's ordering, checked (blind spot: {TEST_BLIND_SPOT})",
-            "",
-            "Differences in test success (points): mean over one method's units minus the "
-            "other's, ± Welch's 95% interval; *within noise* where the interval holds 0; *fails "
-            "in the paper* where the paper's own Table II does not keep the pair.",
-            "",
-            ordering_markdown(pairs),
-            "",
-        ]
     if TEST_BLIND_SPOT in tables:
         lines += [f"### Each policy's test (blind spot: {TEST_BLIND_SPOT})", "",
-                  tests_markdown(runs), ""]  # fmt: skip
+                  tests_markdown(runs, TEST_BLIND_SPOT, config.protocol), ""]  # fmt: skip
     lines += [
         "The paper's Table II (CARLA, 500 episodes per run, a person as guide), for comparison:",
         "",
@@ -686,7 +805,7 @@ def report(config: ReportConfig) -> Path:
         "| Method | scenario | seed | episodes | guide | final episodes: return | success |",
         "|---|---|---|---|---|---|---|",
     ]
-    rank = {m: k for k, m in enumerate(METHOD_ORDER)}
+    rank = {m: k for k, m in enumerate(TABLE_ROWS)}
     for run in sorted(runs, key=lambda r: (r.scenario, rank.get(r.method, 99), r.method, r.seed)):
         if run.episodes:
             labels = "; labels every step" if run.labels_every_step else ""
@@ -700,13 +819,13 @@ def report(config: ReportConfig) -> Path:
             final = _final(run, "return", config.final_episodes)
             success = np.mean([e["success"] == "True" for e in run.episodes[-len(final) :]])
             lines.append(
-                f"| {METHOD_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
+                f"| {PAPER_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
                 f"{len(run.episodes)} | {guide} | {np.mean(final):.2f} (last {len(final)}) | "
                 f"{success:.0%} |"
             )
         else:
             lines.append(
-                f"| {METHOD_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
+                f"| {PAPER_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
                 "behaviour cloning | demonstrations | - | - |"
             )
     for scenario, names in made.items():
@@ -716,6 +835,94 @@ def report(config: ReportConfig) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def rebuild_from_units(config: ReportConfig) -> Path:
+    """Table II, ``ordering.json`` and the Table II section of ``--out``'s report.md, rebuilt
+    from the run units of ``--from_units`` alone: for a study whose runs are not on disk. The
+    rest of that report.md (each policy's test, the runs, the figures: made from the runs) is
+    kept as it is. Returns report.md's path."""
+    source, out = Path(config.from_units), Path(config.out)
+    if not source.exists():
+        raise FileNotFoundError(f"--from_units={source} is missing (give a table_ii.json)")
+    path = out / "report.md"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing: --from_units rewrites a report's Table II")
+    stored = json.loads(source.read_text())
+    tables = {
+        mode: {method: {scenario: _rebuilt(cell, config.protocol, f"{mode}/{method}/{scenario}")
+                        for scenario, cell in row.items()}
+               for method, row in table.items()}
+        for mode, table in stored.items()
+    }  # fmt: skip
+    text = path.read_text()
+    start = text.find("\n" + TABLE_SECTION)
+    ends = [i for i in (text.find("\n" + end, start + 1) for end in TABLE_SECTION_END) if i > 0]
+    if start < 0 or not ends:
+        raise ValueError(f"{path} has no {TABLE_SECTION!r} section to rewrite")
+    command = (f"python -m evaluation.report --from_units={source} "
+               f"--protocol={config.protocol} --out={out}")  # fmt: skip
+    pairs = write_tables(out, tables)
+    section = "\n".join(table_section(tables, pairs, config.protocol, command))
+    path.write_text(text[: start + 1] + section + text[min(ends) :])
+    return path
+
+
+def _rebuilt(cell: dict, protocol: str, where: str) -> dict:
+    """A stored Table II cell recomputed from its run units (its distance kept where the units
+    carry none)."""
+    if "run_units" not in cell:
+        raise ValueError(f"--from_units: {where} has no run_units; see units_from_report")
+    if cell.get("protocol") != protocol:
+        raise ValueError(
+            f"--from_units: {where} was measured under the {cell.get('protocol')} protocol; "
+            f"pass --protocol={cell.get('protocol')}"
+        )
+    distance = (cell["distance_mean"], cell["distance_std"])
+    return cell_from_units(cell["run_units"], protocol, distance)
+
+
+def units_from_report(report_md: Path, table_json: Path, protocol: str) -> dict:
+    """Table II with per-run units, for a report written before table_ii.json kept them: each
+    run's success and collisions from report.md's "Each policy's test" table (rates of k test
+    episodes, printed to 0.1 points: read back as whole counts), each cell's distance from the
+    old table_ii.json, whose means the units must reproduce. Written once for docs/results (the
+    quick study of commit 16f30ba, whose tests ran on the validation protocol's seeds):
+
+        python -c "import json; from pathlib import Path; from evaluation.report import *; \
+            t = units_from_report(Path('docs/results/report.md'), \
+            Path('docs/results/table_ii.json'), 'validation'); \
+            Path('docs/results/table_ii.json').write_text(json.dumps(t, indent=2) + '\\n')"
+    """
+    text, old = report_md.read_text(), json.loads(table_json.read_text())
+    method_of = {name: method for method, name in PAPER_NAMES.items()}
+    tables: dict = {}
+    for mode, table in old.items():
+        heading = f"### Each policy's test (blind spot: {mode})\n\n"
+        if heading not in text:
+            raise ValueError(f"{report_md} has no per-policy table for blind spot {mode}")
+        rows = text.split(heading, 1)[1].split("\n\n", 1)[0].splitlines()[2:]
+        units: dict[tuple[str, str], list[dict]] = defaultdict(list)
+        for row in rows:
+            name, scenario, seed, episodes, success, collision = row.strip("| ").split(" | ")[:6]
+            method, n = method_of[name], int(episodes)
+            units[(method, scenario)].append({
+                "run": f"{method}-s{seed}" if method in METHODS else method, "seed": int(seed),
+                "episodes": n,
+                **{key: 100 * round(float(rate) * n / 100) / n
+                   for key, rate in (("success_rate", success), ("collision_rate", collision))},
+            })  # fmt: skip
+        tables[mode] = {}
+        for method, row in table.items():
+            tables[mode][method] = {}
+            for scenario, cell in row.items():
+                found = units[(method, scenario)]
+                if abs(np.mean([u["success_rate"] for u in found])
+                       - cell["success_rate"]["mean"]) > 1e-6:  # fmt: skip
+                    raise ValueError(f"{mode}/{method}/{scenario}: the runs miss the old mean")
+                distance = (cell["distance_mean"]["mean"], cell["distance_std"])
+                tables[mode][method][scenario] = cell_from_units(found, protocol, distance)
+    return tables
 
 
 @one_line_errors

@@ -1,12 +1,17 @@
-"""Seeds and the scenario a dataset belongs to: what keeps test episodes apart from training.
+"""Seeds and the scenario a dataset belongs to: what keeps evaluation episodes apart from
+training, and the test set apart from the episodes that design decisions are made on.
 
-Training episodes (recording, fine-tuning) are reset with seeds below :data:`TEST_SEED_BASE`;
-every evaluation uses seeds from :func:`evaluation_seeds`, at or above it, so no test episode
-ever replays a training episode's traffic.
+Training episodes (recording, fine-tuning) are reset with seeds below
+:data:`EVALUATION_SEED_BASE`. Evaluation episodes come in two protocols of the same kind (no
+guidance, density 0.6-0.8 of training, the camera's blind spot) on seeds of their own
+(:data:`PROTOCOLS`): the **validation** protocol for experiments, probes and every other design
+decision, and the **test** protocol, used only for the reported tables. :func:`evaluation_seeds`
+gives each its own block of reset seeds, disjoint from training and from the other protocol.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,12 +21,53 @@ from scenarios.config import BLIND_SPOT_MODES
 from scenarios.left_turn import LeftTurnEnv
 from scenarios.overtake import OvertakeEnv
 
-TEST_SEED_BASE = 1_000_000
-"""Evaluation seeds start here; training seeds stay below."""
-TEST_BLIND_SPOT = "road_users"
-"""The camera's blind spot under the test protocol (see ``scenarios.config.BLIND_SPOT_MODES``)."""
+EVALUATION_SEED_BASE = 1_000_000
+"""Evaluation seeds (both protocols) start here; training seeds stay below."""
 SEEDS_PER_RUN = 10_000
 """Room for the episodes of one evaluation seed."""
+EVALUATION_SEEDS = 100
+"""Evaluation seeds per protocol (0-99): a protocol's reset seeds span 100 x 10,000."""
+TEST_SEED_BASE = EVALUATION_SEED_BASE + EVALUATION_SEEDS * SEEDS_PER_RUN
+"""The test protocol's first reset seed (2,000,000); the validation protocol's seeds lie below."""
+TEST_BLIND_SPOT = "road_users"
+"""The camera's blind spot under both protocols (see ``scenarios.config.BLIND_SPOT_MODES``)."""
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """A set of evaluation episodes: evaluation seed ``s``, episode ``k`` is reset with seed
+    ``seed_base + 10,000 s + k`` at a density drawn for ``s``."""
+
+    seed_base: int
+    """Its first reset seed."""
+    density_salt: int | None
+    """Mixed into the generator of each evaluation seed's densities (None - the evaluation
+    seed alone, as every test drew them up to commit 823f152)."""
+    about: str
+    """What it is for, as the report states it."""
+
+
+PROTOCOLS = {
+    "validation": Protocol(
+        EVALUATION_SEED_BASE,
+        None,
+        "for experiments, probes and design decisions; its reset seeds and densities are those "
+        "of every test up to commit 823f152, on which the design decisions so far were made",
+    ),
+    "test": Protocol(
+        TEST_SEED_BASE, TEST_SEED_BASE, "fresh seeds, used only for the reported tables"
+    ),
+}
+"""The two evaluation protocols: validation on reset seeds 1,000,000-1,999,999, test on
+2,000,000-2,999,999."""
+
+
+def protocol_named(name: str) -> Protocol:
+    """The protocol ``name`` (validation or test), or a one-line ``ValueError``."""
+    if name not in PROTOCOLS:
+        raise ValueError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {name!r}")
+    return PROTOCOLS[name]
+
 
 SCENARIO_TASKS = {"overtake": OvertakeEnv.TASK, "left_turn": LeftTurnEnv.TASK}
 """The task string each scenario writes into its datasets."""
@@ -56,22 +102,40 @@ def policy_options(kind: str, scenario: str) -> dict:
     return {**frame_options(scenario), **(OBJECT_ACTOR if kind in OBJECT_KINDS else {})}
 
 
-def evaluation_seeds(seed: int, episodes: int) -> list[int]:
-    """The reset seeds of an evaluation run: disjoint from training and across ``seed`` values."""
+def evaluation_seeds(seed: int, episodes: int, protocol: str = "validation") -> list[int]:
+    """The reset seeds of evaluation seed ``seed`` under ``protocol``: disjoint from training,
+    across ``seed`` values and between the protocols. The test protocol's seeds are given only
+    when asked for by name: everything else (probes, the clone's check after behaviour
+    cloning) draws validation episodes."""
+    base = protocol_named(protocol).seed_base
     if not 0 <= episodes <= SEEDS_PER_RUN:
         raise ValueError(f"episodes must be in [0, {SEEDS_PER_RUN}], got {episodes}")
-    return [TEST_SEED_BASE + seed * SEEDS_PER_RUN + k for k in range(episodes)]
+    if not 0 <= seed < EVALUATION_SEEDS:
+        raise ValueError(
+            f"evaluation seed {seed} is outside [0, {EVALUATION_SEEDS}): its reset seeds would "
+            "leave the protocol's block; choose a smaller seed"
+        )
+    return [base + seed * SEEDS_PER_RUN + k for k in range(episodes)]
 
 
 def check_test_size(episodes: int, seeds: int) -> None:
-    """A test needs at least one episode per evaluation seed and one seed."""
-    if episodes < 1 or seeds < 1:
-        raise ValueError(f"a test needs --episodes >= 1 and --seeds >= 1, got {episodes}, {seeds}")
+    """A test needs at least one episode per evaluation seed and one seed, and at most the
+    protocol's 100 evaluation seeds of 10,000 episodes."""
+    if not (1 <= episodes <= SEEDS_PER_RUN and 1 <= seeds <= EVALUATION_SEEDS):
+        raise ValueError(
+            f"a test needs --episodes in [1, {SEEDS_PER_RUN}] and --seeds in "
+            f"[1, {EVALUATION_SEEDS}], got {episodes}, {seeds}"
+        )
 
 
-def evaluation_densities(seed: int, episodes: int, low: float, high: float) -> list[float]:
-    """The traffic density of each episode of evaluation seed ``seed``, uniform in [low, high]."""
-    return [float(d) for d in np.random.default_rng(seed).uniform(low, high, size=episodes)]
+def evaluation_densities(
+    seed: int, episodes: int, low: float, high: float, protocol: str = "validation"
+) -> list[float]:
+    """The traffic density of each episode of evaluation seed ``seed`` under ``protocol``,
+    uniform in [low, high]."""
+    salt = protocol_named(protocol).density_salt
+    rng = np.random.default_rng(seed if salt is None else [salt, seed])
+    return [float(d) for d in rng.uniform(low, high, size=episodes)]
 
 
 def protocol_blind_spot(blind_spot: str, density_low: float, density_high: float) -> bool | str:
@@ -87,10 +151,11 @@ def protocol_blind_spot(blind_spot: str, density_low: float, density_high: float
 
 
 def check_training_seed(seed: int, episodes: int) -> None:
-    if seed < 0 or seed + episodes > TEST_SEED_BASE:
+    """Training reset seeds ``seed`` .. ``seed + episodes - 1`` stay below the evaluation seeds."""
+    if seed < 0 or seed + episodes > EVALUATION_SEED_BASE:
         raise ValueError(
-            f"training seeds {seed}..{seed + episodes - 1} reach the test seeds "
-            f"(>= {TEST_SEED_BASE}); choose a smaller seed"
+            f"training seeds {seed}..{seed + episodes - 1} reach the evaluation seeds "
+            f"(>= {EVALUATION_SEED_BASE}); choose a smaller seed"
         )
 
 

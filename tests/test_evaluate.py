@@ -1,4 +1,5 @@
-"""The test protocol on a tiny real checkpoint: every metric written, seeds and densities right."""
+"""The evaluation protocols on a tiny real checkpoint: every metric written, seeds and densities
+right, validation and test apart."""
 
 import csv
 import json
@@ -7,7 +8,13 @@ import numpy as np
 import pytest
 
 from evaluation.evaluate import EvaluateConfig, default_out, evaluate
-from pipeline.protocol import TEST_SEED_BASE
+from pipeline.protocol import (
+    EVALUATION_SEED_BASE,
+    TEST_SEED_BASE,
+    check_training_seed,
+    evaluation_densities,
+    evaluation_seeds,
+)
 from policies.checkpoint import CheckpointError, save_pretrained
 from policies.config import PolicyConfig
 from policies.networks import make_actor
@@ -30,7 +37,12 @@ def test_evaluation_writes_every_metric_under_the_test_protocol(tmp_path):
     ):
         assert key in result["pooled"]
     assert set(result["across_seeds"]) >= {"success_rate", "collision_rate", "distance_mean"}
-    assert json.loads((out / "metrics.json").read_text())["guidance"] == "none"
+    written = json.loads((out / "metrics.json").read_text())
+    assert written["guidance"] == "none" and written["protocol"]["protocol"] == "test"
+    assert [u["reset_seeds"] for u in written["per_seed"]] == [
+        [TEST_SEED_BASE, TEST_SEED_BASE + 1],
+        [TEST_SEED_BASE + 10_000, TEST_SEED_BASE + 10_001],
+    ]
     with (out / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 4
@@ -38,6 +50,46 @@ def test_evaluation_writes_every_metric_under_the_test_protocol(tmp_path):
     assert len({r["seed"] for r in rows}) == 4, "evaluation seeds get disjoint reset seeds"
     assert all(0.6 <= float(r["density"]) <= 0.8 for r in rows)
     assert all(float(r["smoothness"]) >= 0.0 for r in rows)
+
+
+def test_the_validation_protocol_drives_its_own_episodes_and_says_so(tmp_path):
+    save_pretrained(make_actor(PolicyConfig(kind="cnn")), tmp_path / "run" / "pretrained_model")
+    out = tmp_path / "validation"
+    options = dict(checkpoint=str(tmp_path / "run"), episodes=2, seeds=1, device="cpu")
+    evaluate(EvaluateConfig(**options, protocol="validation", out=str(out)))
+    assert json.loads((out / "metrics.json").read_text())["protocol"]["protocol"] == "validation"
+    with (out / "episodes.csv").open() as f:
+        rows = [(int(r["seed"]), float(r["density"])) for r in csv.DictReader(f)]
+    densities = evaluation_densities(0, 2, 0.6, 0.8, "validation")
+    assert rows == [(1_000_000 + k, round(d, 6)) for k, d in enumerate(densities)]
+    copied = evaluate(EvaluateConfig(**options, out=str(tmp_path / "test"), same_as=str(out)))
+    assert "same_as" not in copied, "a validation test is never taken as the test protocol's"
+    with pytest.raises(ValueError, match="--protocol must be one of validation, test"):
+        evaluate(EvaluateConfig(**options, protocol="held_out", out=str(tmp_path / "x")))
+
+
+def test_validation_and_test_seeds_are_apart_from_training_and_from_each_other():
+    blocks = [
+        (seeds[0], seeds[-1])
+        for protocol in ("validation", "test")
+        for seeds in (evaluation_seeds(e, 10_000, protocol) for e in range(100))
+    ]
+    assert all(
+        low <= high < after for (low, high), (after, _) in zip(blocks, blocks[1:], strict=False)
+    )
+    assert blocks[0][0] == EVALUATION_SEED_BASE and blocks[99][1] < TEST_SEED_BASE
+    assert blocks[100][0] == TEST_SEED_BASE, "every block apart, validation's below test's"
+    check_training_seed(0, EVALUATION_SEED_BASE)  # every training seed lies below both
+    with pytest.raises(ValueError, match="reach the evaluation seeds"):
+        check_training_seed(EVALUATION_SEED_BASE - 1, 2)
+    with pytest.raises(ValueError, match="outside \\[0, 100\\)"):
+        evaluation_seeds(100, 1, "validation")  # would reach the test protocol's seeds
+    # the validation protocol keeps the episodes every test drew up to commit 823f152
+    assert evaluation_seeds(2, 3) == [1_020_000, 1_020_001, 1_020_002]
+    assert evaluation_densities(2, 50, 0.6, 0.8) == list(
+        np.random.default_rng(2).uniform(0.6, 0.8, 50)
+    )
+    assert evaluation_densities(2, 50, 0.6, 0.8, "test") != evaluation_densities(2, 50, 0.6, 0.8)
 
 
 def test_a_policy_with_the_weights_of_an_earlier_test_takes_its_episodes(tmp_path):
@@ -182,7 +234,7 @@ def test_a_driver_that_reads_no_image_gets_no_camera_frame_in_any_episode():
 
         return full_throttle
 
-    seeds, densities = [1_000_000, 1_000_001, 1_000_002], [0.6, 0.7, 0.8]
+    seeds, densities = evaluation_seeds(0, 3), [0.6, 0.7, 0.8]
     rows = drive_unguided(make_agent, "left_turn", seeds, densities, progress=False, frames=False)
     assert len(rows) == 3 and drawn and not any(drawn), "every episode's frames stay undrawn"
     drive_unguided(make_agent, "left_turn", seeds[:1], densities[:1], progress=False)

@@ -39,6 +39,7 @@ def test_the_surrogate_takes_over_from_a_policy_that_never_changes_lane(tmp_path
         k: v for k, v in again.items() if k != "checkpoint"
     }, "every checkpoint meets the same episodes, noise and surrogate draws"
     written = json.loads(out.read_text())
-    assert written["seeds"][0] >= 1_000_000 and len(written["results"]) == 1
+    assert written["seeds"] == [1_900_000, 1_900_001], "the validation protocol's block 90"
+    assert len(written["results"]) == 1
     _, reused = probe(replace(config, checkpoints=[str(tmp_path / "still")] * 2, out=None))
     assert reused == {**first, "same_as": first["checkpoint"]}, "equal weights: not driven again"

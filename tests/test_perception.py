@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from evaluation.perception_bound import ExpertSettings, PerceptionBoundConfig, perception_bound
-from pipeline.protocol import evaluation_densities, evaluation_seeds
+from pipeline.protocol import TEST_SEED_BASE, evaluation_densities, evaluation_seeds
 from scenarios import ENV_IDS
 from scenarios.experts import OvertakeExpert
 
@@ -89,7 +89,7 @@ def test_an_unknown_perception_is_refused():
         perception_bound(PerceptionBoundConfig(perceptions=["lidar"], episodes=1, seeds=1))
 
 
-def test_perception_bound_drives_the_protocols_episodes_for_each_perception(tmp_path):
+def test_perception_bound_drives_the_validation_protocols_episodes_for_each_perception(tmp_path):
     result = perception_bound(PerceptionBoundConfig(episodes=3, seeds=2, out=str(tmp_path)))
     assert list(result["by_perception"]) == list(OvertakeExpert.PERCEPTIONS)
     assert all(m["episodes"] == 6 for m in result["by_perception"].values())
@@ -100,14 +100,17 @@ def test_perception_bound_drives_the_protocols_episodes_for_each_perception(tmp_
         (reset_seed, round(density, 6))
         for seed in range(2)
         for reset_seed, density in zip(
-            evaluation_seeds(seed, 3), evaluation_densities(seed, 3, 0.6, 0.8), strict=True
+            evaluation_seeds(seed, 3, "validation"),
+            evaluation_densities(seed, 3, 0.6, 0.8, "validation"),
+            strict=True,
         )
     ]
+    assert all(reset_seed < TEST_SEED_BASE for reset_seed, _ in protocol), "a probe's episodes"
     for perception in OvertakeExpert.PERCEPTIONS:
         drove = [
             (int(r["seed"]), float(r["density"])) for r in rows if r["perception"] == perception
         ]
-        assert drove == protocol, "the probe drives make evaluate's test episodes"
+        assert drove == protocol, "the probe drives make evaluate PROTOCOL=validation's episodes"
     assert json.loads((tmp_path / "metrics.json").read_text())["driver"] == "scripted expert"
 
 

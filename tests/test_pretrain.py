@@ -12,7 +12,7 @@ from guides import SurrogateConfig
 from pipeline.agent import PolicyAgent
 from pipeline.offline_data import load_transitions, shaped_reward, split_episodes
 from pipeline.pretrain import PretrainConfig, pretrain
-from pipeline.protocol import TEST_SEED_BASE, evaluation_seeds
+from pipeline.protocol import EVALUATION_SEED_BASE, TEST_SEED_BASE, evaluation_seeds
 from pipeline.record import RecordConfig, record
 from pipeline.rollout import run_episode
 from policies.checkpoint import load_policy
@@ -73,7 +73,8 @@ def test_a_tiny_real_bc_run_fits_the_demonstrations_and_saves_a_loadable_policy(
     # an untrained actor outputs ~0 (its last layer starts within +-3e-3): its error is E[a^2]
     assert (residual**2).mean() < 0.9 * (data.action**2).mean()
     assert result["evaluation"]["episodes"] == 2
-    assert min(result["evaluation"]["seeds"]) >= TEST_SEED_BASE
+    seeds = result["evaluation"]["seeds"]  # the validation protocol's: never a test episode
+    assert EVALUATION_SEED_BASE <= min(seeds) and max(seeds) < TEST_SEED_BASE
     assert json.loads((out / "eval.json").read_text())["policy"] == "pta"
     assert any((out / "tensorboard").iterdir())
     state = data.state[:8]
@@ -107,6 +108,6 @@ def test_cloning_fits_the_surrogates_labels_not_its_noisy_driving(tmp_path):
     assert to_labels < 0.5 * ((predicted - data.action) ** 2).mean()
 
 
-def test_test_seeds_are_disjoint_from_training_and_between_runs():
+def test_evaluation_seeds_are_disjoint_from_training_and_between_runs():
     assert set(evaluation_seeds(0, 50)).isdisjoint(evaluation_seeds(1, 50))
-    assert min(evaluation_seeds(0, 50)) >= TEST_SEED_BASE
+    assert min(evaluation_seeds(0, 50)) >= EVALUATION_SEED_BASE

@@ -85,7 +85,7 @@ def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study,
          / "metrics.json").read_text()
     )  # fmt: skip
     row = next(line for line in text.splitlines() if line.startswith("| TEBC |"))
-    collision = float(row.split("|")[2].split("±")[0])
+    collision = float(row.split("|")[2].split()[0])
     assert collision == pytest.approx(100 * metrics["pooled"]["collision_rate"], abs=0.05)
     assert "| PTA-RLHG | overtake | 0 | 3 | surrogate human (a scripted stand-in" in text
     assert "profile: **quick**" in text
