@@ -41,7 +41,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from guides import SurrogateConfig, SurrogateHuman
 from pipeline.agent import PolicyAgent
 from pipeline.cli import one_line_errors
-from pipeline.finetune import SNAPSHOTS
+from pipeline.run_folder import SNAPSHOTS
 from pipeline.protocol import checkpoint_folder, evaluation_seeds
 from pipeline.rollout import run_episode
 from policies.checkpoint import load_policy, weights_digest

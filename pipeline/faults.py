@@ -11,8 +11,16 @@ import os
 import signal
 
 ENV = "PTA_RLHG_KILL_AT"
-POINTS = ("episode_journaled", "checkpoint_swap", "dataset_append", "dataset_summaries", "refitted")
+POINTS = (
+    "episode_journaled",
+    "checkpoint_swap",
+    "checkpointed",
+    "dataset_append",
+    "dataset_summaries",
+    "refitted",
+)
 """After an episode is journaled, before its row; between the two renames of a checkpoint swap;
+after a checkpoint is whole (an episode boundary that a resumed run continues from exactly);
 inside lerobot's append, before ``finalize``; after the append, before the episode summaries;
 after a refit of the actor, before its checkpoint."""
 _arrivals: dict[str, int] = {}

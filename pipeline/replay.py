@@ -19,6 +19,7 @@ the buffer fills) or float32 object-level rows (17 x 5: 13 MB).
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 KEYS = (
     "state",
@@ -255,6 +256,38 @@ class ReplayBuffer:
         error += self.eps
         self._max_error = max(self._max_error, float(error.max()))
         self.tree.update(index, self._priority(error, self._data["is_intervention"][index]))
+
+    def state_dict(self) -> dict:
+        """The sampling state, the transitions aside: the sum tree's priorities, ``beta``, the
+        largest error seen, the write position and fill, the sampling generator. With the same
+        transitions added again in the same order (a resumed run rebuilds them from its
+        dataset), :meth:`load_state_dict` makes the buffer sample as this one would have."""
+        return {
+            "tree": torch.from_numpy(self.tree._tree.copy()),
+            "beta": self.beta,
+            "max_error": self._max_error,
+            "next": self._next,
+            "size": self._size,
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict` over the same transitions, or a ``ValueError`` when the
+        buffer holds others (another count, or another write position)."""
+        if (state["size"], state["next"]) != (self._size, self._next):
+            raise ValueError(
+                f"the replay holds {self._size} transitions (next write at {self._next}), its "
+                f"saved state {state['size']} (next write at {state['next']}): not the same "
+                "transitions"
+            )
+        tree = state["tree"].numpy()
+        if tree.shape != self.tree._tree.shape:
+            raise ValueError(
+                f"saved priorities for {tree.shape} nodes, not {self.tree._tree.shape}"
+            )
+        self.tree._tree[:] = tree
+        self.beta, self._max_error = float(state["beta"]), float(state["max_error"])
+        self.rng.bit_generator.state = state["rng"]
 
     def _priority(self, error: np.ndarray, is_intervention: np.ndarray) -> np.ndarray:
         return (error + self.human_bonus * is_intervention) ** self.alpha

@@ -1,4 +1,5 @@
-"""A fine-tuning run SIGKILLed at its worst moments resumes and keeps each episode exactly once.
+"""A fine-tuning run SIGKILLed at its worst moments resumes and keeps each episode exactly once;
+killed just after a checkpoint, it resumes into the very run that was never killed.
 
 The kill is real: ``PTA_RLHG_KILL_AT`` (``pipeline.faults``) has the run's process group (the
 run and its dataset writer) SIGKILLed at a named point, and the run is resumed with
@@ -19,26 +20,32 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.dataset import total_episodes
 from pipeline.offline_data import episode_summaries
+from pipeline.pretrain import PretrainConfig, pretrain
+from pipeline.record import RecordConfig, record
 from pipeline.writer import wait_for_writer
 
 EPISODES = 6
 
 
 def run_finetune(tmp: Path, episodes: int, kill_at: str | None = None, resume: bool = False):
+    options = ["--method=td3", f"--episodes={episodes}", "--checkpoint_every=2"]
+    options += ["--random_steps=20", "--device=cpu"]
+    return run_stage(tmp, options + (["--resume=true"] if resume else []), kill_at)
+
+
+def run_stage(tmp: Path, options: list[str], kill_at: str | None = None):
+    """``python -m pipeline.finetune`` into ``tmp/online`` and ``tmp/run``, killed at
+    ``kill_at`` if given."""
     command = [
         sys.executable,
         "-m",
         "pipeline.finetune",
-        "--method=td3",
-        f"--episodes={episodes}",
         f"--dataset={tmp / 'online'}",
         f"--out={tmp / 'run'}",
-        "--checkpoint_every=2",
         "--learning_starts=32",
-        "--random_steps=20",
         "--td3.batch_size=16",
-        "--device=cpu",
-    ] + (["--resume=true"] if resume else [])
+        *options,
+    ]
     env = {k: v for k, v in os.environ.items() if k != "PTA_RLHG_KILL_AT"}
     if kill_at:
         env["PTA_RLHG_KILL_AT"] = kill_at
@@ -95,3 +102,63 @@ def test_the_kill_point_fires_where_named(tmp_path):
     assert not (tmp_path / "run" / "pretrained_model").exists()
     wait_for_writer(tmp_path / "online")
     assert csv_episodes(tmp_path) == [0]  # episode 1 was journaled, its row never written
+
+
+@pytest.fixture(scope="module")
+def demos_and_clone(tmp_path_factory):
+    """Two demonstrations and an object-level TEBC cloned on them for a few steps."""
+    base = tmp_path_factory.mktemp("clone")
+    demos, clone = base / "demos", base / "tebc"
+    record(RecordConfig(scenario="overtake", episodes=2, dataset=str(demos), seed=3))
+    pretrain(
+        PretrainConfig(
+            dataset=str(demos),
+            policy="objects",
+            out=str(clone),
+            steps=3,
+            batch_size=8,
+            eval_episodes=0,
+            threads=1,
+        )
+    )
+    return demos, clone
+
+
+def test_a_run_killed_at_a_checkpoint_resumes_into_the_run_never_killed(tmp_path, demos_and_clone):
+    """PTA-RLHG (prioritized replay, the demonstrations preloaded as human data, refits of the
+    actor on the labels, an unguided last episode): killed after the checkpoint that its first
+    refit writes and resumed, it ends with the same episodes.csv and the same actor, byte for
+    byte, as the run never killed - the replay, its priorities and generator, the labels, the
+    learner and its rates all continue where they were."""
+    demos, clone = demos_and_clone
+    options = [
+        "--method=pta-rlhg",
+        f"--init={clone}",
+        f"--demonstrations={demos}",
+        "--episodes=3",
+        "--unguided_episodes=1",
+        "--refit.rounds=2",  # after episodes 1 and 2, each with its checkpoint
+        "--refit.steps=3",
+        "--actor_warmup=0",  # TD3 moves the actor too
+        "--threads=1",
+        "--device=cpu",
+    ]
+    never, killed = tmp_path / "never", tmp_path / "killed"
+    assert run_stage(never, options).returncode == 0
+    stopped = run_stage(killed, options, kill_at="checkpointed:1")
+    assert stopped.returncode == -signal.SIGKILL, stopped.stderr[-2000:]
+    assert csv_episodes(killed) == [0], "killed at the first checkpoint"
+    resumed = run_stage(killed, [*options, "--resume=true"])
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+
+    def outcome(tmp: Path) -> tuple[bytes, bytes]:
+        run = tmp / "run"
+        return (run / "episodes.csv").read_bytes(), (
+            run / "pretrained_model" / "model.safetensors"
+        ).read_bytes()
+
+    assert csv_episodes(never) == [0, 1, 2]
+    rows_never, actor_never = outcome(never)
+    rows_resumed, actor_resumed = outcome(killed)
+    assert rows_resumed == rows_never
+    assert actor_resumed == actor_never

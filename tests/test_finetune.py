@@ -16,7 +16,7 @@ from safetensors.torch import load_file
 
 from evaluation.intervention_probe import ProbeConfig, probe
 from guides import SurrogateConfig
-from pipeline.finetune import METHODS, FinetuneConfig, finetune
+from pipeline.finetune import METHODS, FinetuneConfig, checked_config, finetune
 from pipeline.offline_data import load_transitions
 from pipeline.pretrain import PretrainConfig, pretrain
 from pipeline.record import RecordConfig, record
@@ -106,6 +106,7 @@ def test_resume_continues_the_episode_count_after_a_sigkill(setup, tmp_path):
         "-m",
         "pipeline.finetune",
         "--method=td3",
+        "--observation=frames",  # as the resume below (the recipe's actor reads objects)
         "--episodes=60",
         f"--dataset={dataset}",
         f"--out={out}",
@@ -238,7 +239,7 @@ def test_a_surrogate_labelling_every_step_labels_the_guided_episodes_in_the_data
     assert "labelling every step" in (dataset / "README.md").read_text()
 
 
-def test_refits_come_every_k_guided_episodes_and_survive_a_kill_before_their_checkpoint(
+def test_refits_come_evenly_over_the_guided_episodes_and_survive_a_kill_before_their_checkpoint(
     setup, tmp_path
 ):
     _, demos, inits = setup
@@ -248,16 +249,16 @@ def test_refits_come_every_k_guided_episodes_and_survive_a_kill_before_their_che
         "-m",
         "pipeline.finetune",
         f"--init={inits['pta']}",
+        "--observation=frames",  # the pixel clone (the recipe's actor reads objects)
         f"--demonstrations={demos}",
         f"--dataset={tmp_path / 'online'}",
         f"--out={out}",
         "--episodes=4",
         "--unguided_episodes=1",
-        "--refit.every=1",
+        "--refit.rounds=3",
         "--refit.steps=5",
         "--refit.final_steps=9",
         "--refit.final_scratch=true",
-        "--refit.batch_size=8",
         "--learning_starts=32",
         "--td3.batch_size=16",
         "--device=cpu",
@@ -277,8 +278,29 @@ def test_refits_come_every_k_guided_episodes_and_survive_a_kill_before_their_che
     assert summary["refits"] == 3 and summary["refit_every"] == 1, "one per guided episode"
     assert load_training_state(out / "pretrained_model")["refits"] == 3
     assert [int(r["episode"]) for r in rows(out)] == [0, 1, 2, 3]
+    assert sorted(p.name for p in (out / "snapshots").iterdir()) == [
+        f"episode-000{k}" for k in (1, 2, 3, 4)
+    ], "refits every episode: a checkpoint at each"
+    options = json.loads((out / "config.json").read_text())
+    assert options["checkpoint_every"] == 1, "resolved: the refit spacing"
+    assert options["observation"] == "frames", "the command line over the recipe"
+    assert options["rear_vacancy"] == 0.3, "the overtaking recipe's traffic"
+    assert options["refit"] == {"rounds": 3, "steps": 5, "final_steps": 9, "final_scratch": True}
     with pytest.raises(ValueError, match="needs a guide"):
-        finetune(FinetuneConfig(method="td3", out=str(tmp_path / "x"), refit=RefitConfig(every=5)))
+        finetune(FinetuneConfig(method="td3", out=str(tmp_path / "x"), refit=RefitConfig(rounds=5)))
+
+
+def test_checkpoints_come_every_25_episodes_or_at_each_refit_when_refits_come_more_often():
+    def every(**options) -> int:
+        return checked_config(FinetuneConfig(**options))[0].checkpoint_every
+
+    assert every(episodes=150) == 25
+    assert every(episodes=150, unguided_episodes=0, refit=RefitConfig(rounds=3)) == 25  # 50
+    assert every(episodes=150, unguided_episodes=0, refit=RefitConfig(rounds=10)) == 15
+    assert every(episodes=150, refit=RefitConfig(rounds=10)) == 12, "over the 120 guided ones"
+    assert every(episodes=150, refit=RefitConfig(rounds=10), checkpoint_every=7) == 7
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        every(checkpoint_every=0)
 
 
 @pytest.mark.parametrize("method", ["pta-rlhg", "hug-rl"])
@@ -295,7 +317,7 @@ def test_a_refit_clones_the_demonstrations_only_for_a_pretrained_actor(setup, tm
             episodes=1,
             unguided_episodes=0,
             surrogate=SurrogateConfig(label_every_step=True),
-            refit=RefitConfig(every=1, steps=2, final_steps=2, batch_size=8),
+            refit=RefitConfig(rounds=1, steps=2),
             **SMALL,
         )
     )
@@ -320,7 +342,7 @@ def test_a_refit_before_any_takeover_of_a_from_scratch_run_is_skipped(setup, tmp
             episodes=2,
             unguided_episodes=0,
             surrogate=never,
-            refit=RefitConfig(every=1, steps=2, batch_size=8),
+            refit=RefitConfig(rounds=2, steps=2),
             **SMALL,
         )
     )
@@ -372,9 +394,13 @@ def test_the_readme_example_leaves_the_demonstrations_unchanged(setup, tmp_path,
     )
     assert {p: p.read_bytes() for p in sorted(demos.rglob("*")) if p.is_file()} == before
     assert dataset_episodes(tmp_path / "datasets" / "overtake-pta-rlhg-s0") == 2
-    # guided throughout: the final window is the run's last fifth, not an empty mean
+    # guided throughout: the final window is the run's last fifth (its last episode), not an
+    # empty mean, and run.json reports that episode
     assert result["final_window"] == 1 and result["final_window_guided"]
-    assert result["final_success_rate"] in (0.0, 1.0)
+    last = rows(tmp_path / "run")[-1]
+    assert result["final_success_rate"] == float(last["success"] == "True")
+    assert result["final_return_mean"] == pytest.approx(float(last["return"]))
+    assert result == json.loads((tmp_path / "run" / "run.json").read_text())
 
 
 def test_a_run_pointed_at_its_demonstrations_is_refused_unless_asked(setup, tmp_path):

@@ -50,7 +50,7 @@ def test_a_refit_pulls_the_actor_to_the_labels_and_ignores_unlabelled_steps():
     learner.actor_optimizer.state[next(learner.actor.parameters())] = {"stale": 1}
     state = torch.from_numpy(states[:32])
     before = learner.actor(state).detach()
-    result = refit(learner, store.transitions(), RefitConfig(steps=150, batch_size=16), seed=0)
+    result = refit(learner, store.transitions(), steps=150, scratch=False, seed=0)
     after = learner.actor(state).detach()
     assert (after - 0.6).abs().mean() < 0.1 < (before - 0.6).abs().mean()
     assert result["refit_samples"] == 32 and result["refit_loss"] < 0.01
@@ -66,33 +66,20 @@ def test_a_scratch_refit_does_not_depend_on_the_weights_it_starts_from():
     learners = [objects_learner(seed) for seed in (0, 1)]
     shape = (16, *learners[0].actor.config.state_shape)
     labels = transitions(rng.normal(0.0, 0.3, size=shape).astype(np.float32), 0.3, labelled=True)
-    config = RefitConfig(steps=5, batch_size=8, scratch=True)
-    for learner in learners:
-        refit(learner, labels, config, seed=7)
-    first, second = (learner.actor.state_dict() for learner in learners)
-    for name in first:
-        torch.testing.assert_close(first[name], second[name])
+    for scratch in (False, True):
+        for learner in learners:
+            refit(learner, labels, steps=5, scratch=scratch, seed=7)
+        first, second = (learner.actor.state_dict() for learner in learners)
+        same = all(torch.equal(first[name], second[name]) for name in first)
+        assert same == scratch, "fresh weights: the same actor; warm starts: two"
 
 
-def test_the_last_refit_takes_its_own_steps_and_fresh_weights():
-    rng = np.random.default_rng(2)
-    config = RefitConfig(steps=3, batch_size=8, final_steps=7, final_scratch=True)
-    assert config.for_refit(final=False) == config
-    shape = (16, *objects_learner().actor.config.state_shape)
-    labels = transitions(rng.normal(0.0, 0.3, size=shape).astype(np.float32), 0.3, labelled=True)
-    weights = {}
-    for final in (False, True):
-        learners = [objects_learner(seed) for seed in (0, 1)]
-        steps = [
-            refit(learner, labels, config.for_refit(final), seed=7)["refit_steps"]
-            for learner in learners
-        ]
-        assert steps == ([7, 7] if final else [3, 3])
-        weights[final] = [learner.actor.state_dict() for learner in learners]
-    warm, fresh = weights[False], weights[True]
-    assert not torch.equal(warm[0]["decoder.0.weight"], warm[1]["decoder.0.weight"]), "warm starts"
-    for name in fresh[0]:
-        torch.testing.assert_close(fresh[0][name], fresh[1][name])
+def test_refits_are_spaced_evenly_over_the_guided_episodes_the_last_with_its_own_steps():
+    config = RefitConfig(rounds=3, steps=4000, final_steps=12000)
+    assert [config.every(n) for n in (150, 60, 2)] == [50, 20, 1]
+    assert RefitConfig().every(150) == 0, "no rounds, no refits"
+    assert (config.steps_of(final=False), config.steps_of(final=True)) == (4000, 12000)
+    assert RefitConfig(steps=7).steps_of(final=True) == 7, "the last as the others by default"
 
 
 def test_an_empty_label_store_says_so():

@@ -181,3 +181,36 @@ def test_clear_errors():
         buf.update_priorities(np.array([1]), np.array([1.0]))
     with pytest.raises(ValueError, match="finite"):
         buf.update_priorities(np.array([0]), np.array([np.nan]))
+
+
+@pytest.mark.parametrize("prioritized", [True, False])
+def test_a_buffer_refilled_and_given_its_saved_state_samples_as_the_original(prioritized):
+    """A resumed run refills its replay from its dataset and restores the sampling state: the
+    priorities learned, beta, the largest error and the generator, past a wrap-around."""
+    original = buffer(capacity=8, prioritized=prioritized)
+    for start in (0, 5):  # 10 transitions: the buffer has wrapped
+        original.add_batch(**transitions(5, intervention=start == 5, start=start))
+    for _ in range(3):
+        sample = original.sample(4)
+        original.update_priorities(sample["index"], sample["reward"] - 3.0)
+    state = original.state_dict()
+
+    refilled = buffer(capacity=8, prioritized=prioritized)
+    refilled.add_batch(**transitions(5, start=0))
+    refilled.add_batch(**transitions(5, intervention=True, start=5))
+    refilled.load_state_dict(state)
+    for _ in range(3):
+        a, b = original.sample(4), refilled.sample(4)
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+        original.update_priorities(a["index"], a["reward"])
+        refilled.update_priorities(b["index"], b["reward"])
+
+    unrestored = buffer(capacity=8, prioritized=prioritized)
+    unrestored.add_batch(**transitions(10, start=0))
+    if prioritized:  # the same transitions without the state draw other batches
+        assert not np.array_equal(unrestored.sample(4)["index"], original.sample(4)["index"])
+    short = buffer(capacity=8, prioritized=prioritized)
+    short.add_batch(**transitions(3))
+    with pytest.raises(ValueError, match="not the same transitions"):
+        short.load_state_dict(state)
