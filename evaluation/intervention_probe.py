@@ -41,9 +41,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 from guides import SurrogateConfig, SurrogateHuman
 from pipeline.agent import PolicyAgent
 from pipeline.cli import one_line_errors
-from pipeline.run_folder import SNAPSHOTS
 from pipeline.protocol import checkpoint_folder, evaluation_seeds
 from pipeline.rollout import run_episode
+from pipeline.run_folder import SNAPSHOTS
 from policies.checkpoint import load_policy, weights_digest
 from policies.device import resolve_device
 from scenarios import ENV_IDS

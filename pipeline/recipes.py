@@ -214,4 +214,3 @@ def finetune_defaults(config) -> dict:
     if config.method not in METHODS:
         return {}
     return recipe(config.scenario).finetune_defaults(config.method)
-
