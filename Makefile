@@ -12,7 +12,7 @@ DRIVER ?= expert
 DEVICE ?= auto
 REALTIME ?= 1
 
-.PHONY: install demo test lint bench drive scenario-table record mcap-summary push pull clean \
+.PHONY: install demo test test-fast lint bench drive scenario-table record mcap-summary push pull clean \
 	pretrain finetune evaluate reproduce report expert-demo
 
 install: $(STAMP)
@@ -139,6 +139,10 @@ test: lint
 			&& $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(X_TOOLS) \
 			|| echo "could not install $(X_TOOLS): tests/test_person.py will skip"; fi; fi
 	$(VENV)/bin/pytest
+
+## The edit-and-test loop: ruff and the tests not marked slow (under 3 minutes on 2 cores).
+test-fast: lint
+	$(VENV)/bin/pytest -m "not slow"
 
 bench: install
 	$(PY) -m evaluation.bench

@@ -24,6 +24,8 @@ from pipeline.pretrain import PretrainConfig, pretrain
 from pipeline.record import RecordConfig, record
 from pipeline.writer import wait_for_writer
 
+pytestmark = pytest.mark.slow  # real runs: make test-fast leaves this module out
+
 EPISODES = 6
 
 

@@ -32,6 +32,7 @@ def run_stages(tmp_path, device: str) -> dict:
     )
     run = finetune(
         FinetuneConfig(
+            observation="objects",  # the TEBC above: the recipe's object-level actor
             init=str(tmp_path / "bc"),
             dataset=str(tmp_path / "online"),
             demonstrations=str(demos),

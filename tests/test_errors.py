@@ -43,11 +43,13 @@ def test_evaluate_zero_episodes(tmp_path):
     assert "--episodes in [1, " in line and "got 0" in line
 
 
+@pytest.mark.slow
 def test_pretrain_on_a_missing_dataset(tmp_path):
     line = one_line_error("pipeline.pretrain", f"--dataset={tmp_path / 'none'}", "--steps=1")
     assert str(tmp_path / "none") in line
 
 
+@pytest.mark.slow
 def test_finetune_with_an_unknown_method_or_device(tmp_path):
     assert "unknown method 'nope'" in one_line_error("pipeline.finetune", "--method=nope")
     line = one_line_error("pipeline.finetune", "--method=td3", "--device=tpu", f"--out={tmp_path}")

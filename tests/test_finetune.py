@@ -25,6 +25,8 @@ from pipeline.writer import wait_for_writer
 from policies.checkpoint import load_training_state
 from policies.td3 import TD3Config
 
+pytestmark = pytest.mark.slow  # real runs: make test-fast leaves this module out
+
 SMALL = dict(learning_starts=32, random_steps=20, td3=TD3Config(batch_size=16))
 
 

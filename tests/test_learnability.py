@@ -11,6 +11,7 @@ import pytest
 from lab.learnability import LearnabilityConfig, explained_variance, format_table, learnability
 
 
+@pytest.mark.slow
 def test_the_object_list_carries_the_speed_and_the_gap_decision(tmp_path):
     """The object-level state holds the ego's speed and every road user the gap decision is
     made on: the object learner fits both (seeds 0-3 measured at least 0.96 and 0.90), so the

@@ -189,6 +189,7 @@ def test_replay_keeps_float_states_and_names_a_wrong_dtype():
 @pytest.mark.parametrize(
     "kind, method, report_name", [("objects", "pta-rlhg", "tebc"), ("pooled", "pa-rlhg", "bc")]
 )
+@pytest.mark.slow
 def test_pretrain_and_finetune_an_object_level_policy(demos, tmp_path, kind, method, report_name):
     result = pretrain(
         PretrainConfig(

@@ -22,6 +22,8 @@ from pipeline.record import RecordConfig, record
 from pipeline.rollout import run_episode
 from pipeline.writer import EpisodeWriter, journal_dir, wait_for_writer
 
+pytestmark = pytest.mark.slow  # real runs: make test-fast leaves this module out
+
 
 def episodes_on_disk(info: Path) -> int:
     """total_episodes of an info.json that lerobot may be rewriting right now (not atomic)."""

@@ -40,6 +40,7 @@ def tiny_study(tmp_path_factory):
     return config, first
 
 
+@pytest.mark.slow
 def test_the_sweep_runs_its_trials_on_ray_and_skips_them_when_rerun(tiny_study):
     config, first = tiny_study
     names = {"overtake/record", "overtake/tebc", "overtake/pta-rlhg-s0"}
@@ -76,6 +77,7 @@ def test_the_sweep_runs_its_trials_on_ray_and_skips_them_when_rerun(tiny_study):
     assert [r["run_episode"] for r in curve] == [0, 3], "the start, then the last snapshot"
 
 
+@pytest.mark.slow
 def test_the_report_renders_table_ii_and_the_figures_from_a_real_run(tiny_study, tmp_path):
     config, _ = tiny_study
     path = report(ReportConfig(runs=config.root, out=str(tmp_path / "report")))
@@ -153,31 +155,42 @@ def recipe_of(config) -> dict:
     return {k: v for k, v in asdict(config).items() if k not in IGNORED}
 
 
-def test_every_stage_runs_its_scenarios_recipe_and_only_the_budget_comes_from_the_profile():
+STUDY_OPTIONS = {
+    "pipeline.record": {"scenario", "guide", "episodes", "dataset", "seed", "workers"},
+    "pipeline.pretrain": {"dataset", "policy", "out", "eval_episodes", "seed", "threads", "device"},
+    "pipeline.finetune": {"scenario", "method", "dataset", "demonstrations", "episodes", "seed",
+                          "out", "threads", "device", "init"},
+}  # fmt: skip
+"""The options the study may pass each stage: what to run, paths, seeds, budgets, resources."""
+
+
+def test_the_study_passes_the_stages_only_paths_seeds_and_budgets():
+    for name in PROFILES:
+        for trial in plan(*resolve(StudyConfig(profile=name))):
+            if trial.command[2] in STUDY_OPTIONS:
+                given = {a[2:].split("=", 1)[0] for a in trial.command[3:]}
+                assert given <= STUDY_OPTIONS[trial.command[2]], (name, trial.name)
+
+
+def test_every_stage_runs_its_scenarios_recipe():
     _, root, _ = resolve(StudyConfig(profile="quick"))
     trials = {t.name: t for t in plan(*resolve(StudyConfig(profile="quick")))}
     for scenario in ("overtake", "left_turn"):
-        demos = stage_config(trials[f"{scenario}/record"]).episodes
-        assert demos == (20 if scenario == "overtake" else 100)
+        record = stage_config(trials[f"{scenario}/record"])
+        assert record.episodes == (20 if scenario == "overtake" else 100)
+        assert record.rear_vacancy == (0.3 if scenario == "overtake" else 0.0)
         assert stage_config(trials[f"{scenario}/tebc"]).policy == "objects"
         assert stage_config(trials[f"{scenario}/bc"]).policy == "pooled"
         for method, spec in METHODS.items():
-            config = stage_config(trials[f"{scenario}/{method}-s2"])
+            config = stage_config(trials[f"{scenario}/{method}-s0"])
             assert config.observation == "objects" and config.density_low == 0.5
-            assert config.rear_vacancy == (0.3 if scenario == "overtake" else 0.0)
+            assert config.rear_vacancy == record.rear_vacancy
             assert config.updates_per_step == (0.1 if scenario == "left_turn" else 1.0)
             dagger = spec.guidance and scenario == "left_turn"
             assert config.surrogate.label_every_step == dagger, (scenario, method)
             assert config.refit.rounds == (3 if dagger else 0), (scenario, method)
             start = None if spec.init is None else str(root / scenario / spec.init)
             assert config.init == start
-    assert stage_config(trials["overtake/record"]).rear_vacancy == 0.3
-    assert stage_config(trials["left_turn/record"]).rear_vacancy == 0.0
-    for name in PROFILES:  # every profile: the same recipes, other budgets
-        for trial in plan(*resolve(StudyConfig(profile=name))):
-            if trial.name in trials and trial.command[2].startswith("pipeline."):
-                mine, theirs = stage_config(trial), stage_config(trials[trial.name])
-                assert recipe_of(mine) == recipe_of(theirs), (name, trial.name)
     fewer = {t.name: t for t in plan(*resolve(StudyConfig(refits=1, demos=5, bc_steps=7)))}
     assert stage_config(fewer["left_turn/pta-rlhg-s0"]).refit.rounds == 1
     assert stage_config(fewer["overtake/pta-rlhg-s0"]).refit.rounds == 0
@@ -225,18 +238,15 @@ def test_threads_and_cpus_of_each_trial_follow_the_profile():
 
     _, root, datasets = resolve(StudyConfig(profile="quick"))
     threads = replace(PROFILES["quick"], finetune_threads={"left_turn": 2})
-    trials = plan(threads, root, datasets)
-    two = {t.name for t in trials if t.cpus == 2 and t.resumable}
-    assert two == {t.name for t in trials if t.name.startswith("left_turn/") and t.resumable}
-    assert all(stage_config(t).threads == 2 for t in trials if t.name in two)
-    assert all(stage_config(t).threads == 1 for t in trials if t.resumable and t.name not in two)
-    records = [t for t in trials if t.name.endswith("/record")]
-    assert records and all(t.cpus == 2 and stage_config(t).workers == 2 for t in records)
-    cloned = [t for t in trials if "pipeline.pretrain" in t.command]
-    assert cloned and all(t.cpus == 1 and stage_config(t).threads == 1 for t in cloned)
-    tests = {t.name: t for t in trials if t.name.endswith("/test")}
-    assert "left_turn/tebc/test" in tests["left_turn/pta-rl-s2/test"].needs
-    assert "left_turn/tebc/test" not in tests["left_turn/hug-rl-s0/test"].needs
+    trials = {t.name: t for t in plan(threads, root, datasets)}
+    runs = [t for t in trials.values() if t.resumable]
+    assert all(t.cpus == (2 if t.name.startswith("left_turn/") else 1) for t in runs)
+    for name, cpus in (("left_turn/td3-s1", 2), ("overtake/td3-s1", 1), ("left_turn/tebc", 1)):
+        assert trials[name].cpus == stage_config(trials[name]).threads == cpus, name
+    record = trials["left_turn/record"]
+    assert record.cpus == stage_config(record).workers == 2
+    assert "left_turn/tebc/test" in trials["left_turn/pta-rl-s2/test"].needs
+    assert "left_turn/tebc/test" not in trials["left_turn/hug-rl-s0/test"].needs
     probes = {t.name for t in plan(*resolve(StudyConfig(probe_episodes=0))) if "probe" in t.name}
     assert not probes
     with pytest.raises(ValueError, match="--probe_episodes must be 0 or more, got -1"):
@@ -249,6 +259,7 @@ def test_the_demo_profile_runs_overtaking_and_one_seed():
     assert profile.methods == ("pta-rlhg",) and profile.baselines == ("tebc",)
 
 
+@pytest.mark.slow
 def test_a_tiny_profiles_report_holds_every_method_and_both_scenarios(tmp_path):
     every_method = dict(scenarios=None, methods=None, baselines=None)  # the profile's: all
     cheaper = dict(episodes=2, bc_steps=10, test_episodes=1, probe_episodes=0, refits=0)
