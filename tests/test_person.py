@@ -15,15 +15,15 @@ import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pygame
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-import scenarios
 from guides.display import YOU
 from pipeline.mcap_log import summarize
+from pipeline.recipes import recipe
+from pipeline.session import make_training_env
 
 TOOLS = ("Xvfb", "xdotool", "xwininfo", "import")
 pytestmark = pytest.mark.skipif(
@@ -169,7 +169,8 @@ def test_a_person_records_by_keyboard_in_real_time(tmp_path, display):
 def _assert_observations_replay_headless(dataset, actions) -> None:
     """The frames stored by the recorder with its window open under X are byte for byte those
     of the same episode replayed here without any window."""
-    env = gym.make(scenarios.ENV_IDS["overtake"])
+    # make record's traffic: the scenario's recipe (overtaking leaves out cars from behind)
+    env = make_training_env("overtake", 1.0, recipe("overtake").rear_vacancy)
     env.unwrapped.config["duration"] = DURATION
     obs, _ = env.reset(seed=0)
     for i, action in enumerate(actions):
