@@ -56,6 +56,7 @@ def test_finetune_with_an_unknown_method_or_device(tmp_path):
     assert "--device must be one of" in line
 
 
+@pytest.mark.slow
 def test_finetune_into_the_demonstrations(demos, tmp_path):
     line = one_line_error(
         "pipeline.finetune",

@@ -57,6 +57,7 @@ def test_pull_offline_is_a_clear_error_and_creates_nothing(tmp_path):
     assert not target.exists() and not any(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_push_command_reports_the_error(dataset, tmp_path):
     result = subprocess.run(
         [

@@ -86,6 +86,7 @@ def test_object_state_puts_the_ego_first():
     env.close()
 
 
+@pytest.mark.slow
 def test_dataset_object_states_equal_the_simulator_ones(demos, replay_actor):
     transitions = load_transitions(demos, observation="objects")
     episode0 = transitions.select(transitions.episode_index == 0)
@@ -150,6 +151,7 @@ def test_a_dataset_recorded_earlier_is_refused_in_one_line(tmp_path, change, mes
     assert "\n" not in str(error.value)
 
 
+@pytest.mark.slow
 def test_object_actor_and_critics_learn_on_the_recorded_states(demos, one_thread):
     data = load_transitions(demos, observation="objects")
     config = PolicyConfig(kind="objects", scenario="left_turn", d_model=32, layers=1)

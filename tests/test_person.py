@@ -93,6 +93,7 @@ class Window:
         self.x("import", "-window", self.id, str(path))
 
 
+@pytest.mark.slow
 def test_a_person_records_by_keyboard_in_real_time(tmp_path, display):
     root = tmp_path / "by-hand"
     command = [

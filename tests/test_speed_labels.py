@@ -77,6 +77,7 @@ def test_speed_offsets_are_checked():
         pad_speed_labels(np.zeros((5, 2)))
 
 
+@pytest.mark.slow
 def test_the_dataset_keeps_the_labels_and_cloning_makes_states_of_them(demos, tmp_path):
     data = load_transitions(demos, observation="objects")
     assert data.speed_labels.shape == (len(data), SPEED_LABELS, 2)

@@ -87,6 +87,7 @@ def _summaries(root) -> dict[int, dict]:
     return {row["index"]: row for row in map(json.loads, lines)}
 
 
+@pytest.mark.slow
 def test_every_episode_becomes_a_playable_h264_video_and_a_png(dataset, tmp_path, one_thread):
     paths = visualize(VisualizeConfig(dataset=str(dataset), out=str(tmp_path)))
     assert [p.name for p in paths] == ["episode_0.mp4", "episode_1.mp4", "episode_2.mp4"]
