@@ -28,11 +28,13 @@ def one_line_error(*args: str) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 def test_evaluate_without_a_checkpoint():
     line = one_line_error("evaluation.evaluate", "--checkpoint=")
     assert "no checkpoint given: pass CHECKPOINT=" in line
 
 
+@pytest.mark.slow
 def test_evaluate_a_checkpoint_that_is_not_there(tmp_path):
     line = one_line_error("evaluation.evaluate", f"--checkpoint={tmp_path / 'nothing'}")
     assert f"no checkpoint folder at {tmp_path / 'nothing'}" in line

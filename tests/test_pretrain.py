@@ -50,6 +50,7 @@ def test_transitions_split_by_episode_and_shape_the_reward_at_onset_only(demos):
     np.testing.assert_allclose(shaped - transitions.reward, [0, -1, 0, 0, -1, -1])
 
 
+@pytest.mark.slow
 def test_a_tiny_real_bc_run_fits_the_demonstrations_and_saves_a_loadable_policy(demos, tmp_path):
     out = tmp_path / "bc"
     config = PretrainConfig(
@@ -87,6 +88,7 @@ def test_a_tiny_real_bc_run_fits_the_demonstrations_and_saves_a_loadable_policy(
         )
 
 
+@pytest.mark.slow
 def test_cloning_fits_the_surrogates_labels_not_its_noisy_driving(tmp_path):
     """Demonstrations driven with noise (DART) are cloned on the expert's clean labels."""
     root = tmp_path / "noisy-demos"

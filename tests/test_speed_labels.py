@@ -51,6 +51,7 @@ def test_each_speed_label_is_the_experts_pedal_at_that_speed_and_the_scene_is_un
     assert len(checked) > 1, "the labels differ with the speed somewhere in the episode"
 
 
+@pytest.mark.slow
 def test_speed_labels_change_nothing_the_episode_records():
     def drive(offsets):
         env = gym.make(scenarios.ENV_IDS["left_turn"], frames=False)
