@@ -78,6 +78,9 @@ pretrain: install
 ## episodes go to a dataset of its own (DATASET, default datasets/<scenario>-<method>-s<seed>;
 ## a dataset holding demonstrations is refused unless APPEND_TO_DEMOS=1). RESUME=1 continues:
 ## make finetune SCENARIO=overtake METHOD=pta-rlhg INIT=outputs/overtake/tebc DEMOS=datasets/overtake-demos EPISODES=500 SEED=0
+## METHOD: the paper's pta-rlhg, pta-rl, pa-rlhg, hug-rl, rlfd or td3 (the guided ones learn from
+## takeovers only), or dagger - DAgger (scripted labeller), a reference beyond the paper on the
+## left turn only (the surrogate labels every step, at other speeds too; the actor is re-cloned).
 METHOD ?= pta-rlhg
 INIT ?=
 RESUME ?= 0

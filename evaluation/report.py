@@ -37,7 +37,14 @@ import matplotlib
 import numpy as np
 
 from pipeline.protocol import PROTOCOLS, TEST_BLIND_SPOT, protocol_named
-from pipeline.recipes import BASELINES, METHODS, PAPER_NAMES, TABLE_ROWS, actor_kind
+from pipeline.recipes import (
+    BASELINES,
+    BEYOND_PAPER,
+    METHODS,
+    PAPER_NAMES,
+    TABLE_ROWS,
+    actor_kind,
+)
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -326,8 +333,10 @@ def units_markdown(table: dict) -> str:
     return "\n".join(lines)
 
 
-GUIDED = tuple(m for m in TABLE_ROWS if m in METHODS and METHODS[m].guidance)
-UNGUIDED = tuple(m for m in TABLE_ROWS if m in METHODS and not METHODS[m].guidance)
+PAPER_ROWS = tuple(m for m in TABLE_ROWS if m not in BEYOND_PAPER)
+"""Table II's rows that are the paper's: the ones its ordering check compares."""
+GUIDED = tuple(m for m in PAPER_ROWS if m in METHODS and METHODS[m].guidance)
+UNGUIDED = tuple(m for m in PAPER_ROWS if m in METHODS and not METHODS[m].guidance)
 BC_STARTS = {m: METHODS[m].init for m in GUIDED if METHODS[m].pretrained}
 """The behaviour-cloning policy each pretrained guided method starts from."""
 
@@ -342,10 +351,11 @@ def ordering(table: dict) -> list[dict]:
     guided method above its BC start. A pair is ``beyond_noise`` when Welch's 95% interval on
     the difference across training runs excludes 0 (no interval - ``ci95`` None - where a side
     has one run), ``paper_holds`` when the paper's own Table II keeps it (not every pair does);
-    pairs with a method not in ``table`` are left out."""
+    pairs with a method not in ``table`` are left out, and so are the rows beyond the paper
+    (``BEYOND_PAPER``: the paper claims nothing of them)."""
     claims = [
         ("PTA-RLHG at or above every other method", "pta-rlhg", m, True)
-        for m in TABLE_ROWS
+        for m in PAPER_ROWS
         if m != "pta-rlhg"
     ]
     claims += [("guided above unguided", g, u, False) for g in GUIDED for u in UNGUIDED]
@@ -734,6 +744,12 @@ def table_section(
     if not tables:
         lines += [f"No test results under the {protocol} protocol found "
                   f"(`make evaluate PROTOCOL={protocol}`).", ""]  # fmt: skip
+    beyond = [m for m in BEYOND_PAPER if any(m in table for table in tables.values())]
+    if beyond:
+        names = ", ".join(PAPER_NAMES.get(m, m) for m in beyond)
+        lines += [f"Beyond the paper, below its rows: {names} (a reference method, not the "
+                  "paper's: `pipeline.recipes.BEYOND_PAPER`); the ordering check and the paper's "
+                  "table leave it out.", ""]  # fmt: skip
     for mode, table in tables.items():
         lines += [f"### Blind spot: {mode}", "", table_markdown(table), "",
                   units_markdown(table), ""]  # fmt: skip

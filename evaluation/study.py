@@ -56,6 +56,8 @@ class Profile:
     """Evaluation seeds per policy."""
     scenarios: tuple[str, ...] = ("overtake", "left_turn")
     methods: tuple[str, ...] = tuple(METHODS)
+    """RL methods run, each on the scenarios whose recipe has it (``Recipe.offers``: the
+    ``dagger`` reference row on the left turn only)."""
     baselines: tuple[str, ...] = tuple(BASELINES)
     """Behaviour-cloning baselines tested beside the RL methods."""
     record_workers: int = 2
@@ -78,8 +80,8 @@ class Profile:
     bc_steps: int | None = None
     """Behaviour-cloning steps (None - each recipe's)."""
     refits: int | None = None
-    """Refits of each guided run on scenarios whose recipe refits (None - the recipe's; 0 -
-    none)."""
+    """Refits of each run whose recipe refits (the ``dagger`` row on the left turn; None - the
+    recipe's; 0 - none)."""
 
     def demonstrations(self, scenario: str) -> int:
         return recipe(scenario).demonstrations if self.demos is None else self.demos
@@ -98,7 +100,9 @@ PROFILES = {
                     finetune_threads={"left_turn": 2}),
 }  # fmt: skip
 """Three budgets over the same recipes. ``paper``: the paper's 500 episodes per run. ``quick``:
-every method and seed on this 2-core machine. ``demo``: the end-to-end pipeline on Overtake
+every method and seed on this 2-core machine. Both run every method of ``METHODS`` where its
+scenario's recipe has it: the paper's on both scenarios, the ``dagger`` reference row (beyond
+the paper) on the left turn only. ``demo``: the end-to-end pipeline on Overtake
 (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn), PTA-RLHG and TEBC only, one
 fine-tuning seed and one evaluation seed."""
 
@@ -133,8 +137,8 @@ class StudyConfig:
     """Intervention-probe episodes per snapshot of each guided run, in every scenario (default -
     the profile's, per scenario; 0 - none)."""
     refits: int | None = None
-    """Refits of each guided run on scenarios whose recipe refits (default - the recipe's;
-    0 - none)."""
+    """Refits of each run whose recipe refits (the ``dagger`` row on the left turn; default -
+    the recipe's; 0 - none)."""
     extra_blind_spots: list[str] | None = None
     """Blind-spot modes tested besides the protocol's (default: the profile's; ``[]``: none)."""
     cpus: int | None = None
@@ -201,6 +205,12 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
     unknown = set(profile.methods) - set(METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
+    for method in config.methods or ():
+        if not any(recipe(s).offers(method) for s in profile.scenarios):
+            raise ValueError(
+                f"{method} has no recipe on {', '.join(profile.scenarios)}; "
+                f"it runs on {[s for s in RECIPES if recipe(s).offers(method)]}"
+            )
     extra_modes = {"none", *BLIND_SPOT_MODES} - {TEST_BLIND_SPOT}
     unknown = set(profile.extra_blind_spots) - extra_modes
     if unknown:
@@ -225,8 +235,9 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
         demos = datasets / f"{scenario}-demos"
         record = _record_trial(profile, scenario, root, demos)
         trials.append(record)
+        methods = [m for m in profile.methods if recipe(scenario).offers(m)]
         bc_needed = set(profile.baselines) | {
-            METHODS[m].init for m in profile.methods if METHODS[m].pretrained
+            METHODS[m].init for m in methods if METHODS[m].pretrained
         }
         trials += [
             _bc_trial(profile, scenario, name, root, demos, record.name, device)
@@ -235,7 +246,7 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
         tested = [
             (f"{scenario}/{name}", root / scenario / name, None) for name in profile.baselines
         ]
-        for method in profile.methods:
+        for method in methods:
             bc = METHODS[method].init  # a tested start: its trial name and folder
             start = (f"{scenario}/{bc}", root / scenario / bc) if bc in profile.baselines else None
             for seed in profile.seeds:
@@ -306,8 +317,8 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
         f"--threads={threads}",
         f"--device={device}",
     ]
-    refits = METHODS[method].guidance and recipe(scenario).guided_refits
-    if refits and profile.refits is not None:
+    guidance = recipe(scenario).guidance(method)
+    if guidance is not None and guidance.refits and profile.refits is not None:
         command.append(f"--refit.rounds={profile.refits}")
     needs = [f"{scenario}/record"]
     start = METHODS[method].init

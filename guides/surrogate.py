@@ -5,7 +5,7 @@ Not a person: everything that reports its interventions says "surrogate".
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -30,9 +30,10 @@ show (``LeftTurnExpert``'s ``visible`` prediction) and keeping wider margins (4 
 learner's errors."""
 SURROGATE_STYLE = {"overtake": "standard", "left_turn": "cautious"}
 """The surrogate's style by default (``auto``)."""
-SURROGATE_SPEED_OFFSETS = {"left_turn": (-3.0, -1.5, 1.5, 3.0)}
-"""The counterfactual speed labels each scenario's surrogate gives by default [m/s offsets]:
-the left turn's pedal; none on overtaking, whose expert steers."""
+DAGGER_SPEED_OFFSETS = (-3.0, -1.5, 1.5, 3.0)
+"""The counterfactual speed labels of the left turn's DAgger reference row (``dagger`` in
+``pipeline.recipes``) [m/s offsets]. No default gives them: a person cannot, and the paper's
+methods learn from takeovers only."""
 
 
 @dataclass
@@ -79,12 +80,13 @@ class SurrogateConfig:
     the noise), so that fine-tuning's supervised term learns in every state the agent drives
     into (DAgger's labels), not only in the takeovers. A script can; a person labels only what
     they drive."""
-    speed_offsets: list[float] | None = None
+    speed_offsets: list[float] = field(default_factory=list)
     """Counterfactual labels (the left turn) - at every step it labels, also say what its expert
     would do in the same scene at the ego's speed plus each offset [m/s] (clipped to the ego's
     range; at most ``SPEED_LABELS`` offsets), so that cloning learns how the pedal depends on
-    the speed from states a few m/s faster or slower than the ones driven. None - the
-    scenario's (``SURROGATE_SPEED_OFFSETS``); [] - none. A script can; a person cannot."""
+    the speed from states a few m/s faster or slower than the ones driven. Default [] - none, in
+    every scenario (recordings and the paper's methods included); the DAgger reference row gives
+    ``DAGGER_SPEED_OFFSETS``. A script can; a person cannot."""
     seed: int = 0
     """Seed of the action noise; each episode draws from its own stream (``seed``, episode
     index), so that an episode is the same whichever episodes came before it (recording in
@@ -115,10 +117,7 @@ class SurrogateHuman:
             raise ValueError(
                 f"style must be auto, standard or (on the left turn) cautious, got {style!r}"
             )
-        offsets = self.config.speed_offsets
-        self.speed_offsets = tuple(
-            SURROGATE_SPEED_OFFSETS.get(scenario, ()) if offsets is None else offsets
-        )
+        self.speed_offsets = tuple(self.config.speed_offsets or ())  # None (old configs) - none
         if len(self.speed_offsets) > SPEED_LABELS:
             raise ValueError(f"speed_offsets takes at most {SPEED_LABELS} offsets")
         if self.speed_offsets and scenario != "left_turn":

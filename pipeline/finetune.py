@@ -134,6 +134,10 @@ class FinetuneConfig:
     """Seconds of countdown before each of a person's guided episodes."""
     unguided_episodes: int | None = None
     """Final episodes without guidance (default - 100, or the last fifth of shorter runs)."""
+    unguided_every: int = 0
+    """Guided methods - every this many episodes before the unguided tail, one runs without the
+    guide (0 - none), so that the critic also learns what the agent's own actions lead to where
+    a guide would have prevented it (a collision the guide hides is never in the replay)."""
     penalty: float = 1.0
     """r_penalty of Eq. 16, subtracted on the first step of each intervention."""
     random_steps: int = 500
@@ -360,6 +364,8 @@ class Schedule:
 
     tail_start: int
     """The first episode of the unguided tail."""
+    unguided_every: int
+    """Every this many episodes before the tail, one unguided (0 - none)."""
     refit_rounds: int
     """Refits in the run (``refit.rounds``)."""
     refit_every: int
@@ -368,10 +374,13 @@ class Schedule:
     @classmethod
     def of(cls, config: FinetuneConfig) -> Schedule:
         tail_start = config.episodes - unguided_tail(config)
-        return cls(tail_start, config.refit.rounds, config.refit.every(tail_start))
+        return cls(
+            tail_start, config.unguided_every, config.refit.rounds, config.refit.every(tail_start)
+        )
 
     def guided(self, episode: int) -> bool:
-        return episode < self.tail_start
+        every = self.unguided_every
+        return episode < self.tail_start and not (every and (episode + 1) % every == 0)
 
     def refits_due(self, episodes: int) -> int:
         """Refits owed after ``episodes`` episodes: one per ``refit_every`` guided episodes, at
@@ -458,6 +467,8 @@ def checked_config(config: FinetuneConfig) -> tuple[FinetuneConfig, Method]:
         raise ValueError(f"--updates_per_step must be positive, got {config.updates_per_step}")
     if config.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {config.episodes}")
+    if config.unguided_every < 0:
+        raise ValueError(f"--unguided_every must be >= 0, got {config.unguided_every}")
     if config.checkpoint_every is not None and config.checkpoint_every < 1:
         raise ValueError(f"--checkpoint_every must be at least 1, got {config.checkpoint_every}")
     method = METHODS[config.method]
@@ -660,10 +671,12 @@ def updates_owed(steps_before: int, steps: int, per_step: float) -> int:
 
 def learn(learner: TD3Learner, buffer: ReplayBuffer, updates: int, learning_starts: int) -> dict:
     """``updates`` TD3 updates on prioritized (or uniform) batches, the priorities following the
-    TD errors; the mean losses (none before the buffer holds ``learning_starts``)."""
+    TD errors. Returns the mean losses, the actor steps made (``actor_updates``) and, over the
+    sampled takeovers, Q1 of the guide's and of the agent's rejected actions (``q_guide``,
+    ``q_agent``); nothing before the buffer holds ``learning_starts``."""
     if len(buffer) < max(learning_starts, learner.config.batch_size):
         return {}
-    critic, actor = [], []
+    critic, actor, guide_q, agent_q, takeovers = [], [], [], [], []
     learner.actor.train()
     for _ in range(updates):
         sample = buffer.sample(learner.config.batch_size)
@@ -673,10 +686,17 @@ def learn(learner: TD3Learner, buffer: ReplayBuffer, updates: int, learning_star
         critic.append(metrics["critic_loss"])
         if "actor_loss" in metrics:
             actor.append(metrics["actor_loss"])
+        if "takeover_samples" in metrics:
+            takeovers.append(metrics["takeover_samples"])
+            guide_q.append(metrics["q_guide"])
+            agent_q.append(metrics["q_agent"])
     learner.actor.eval()
-    out = {"critic_loss": float(np.mean(critic))}
+    out = {"critic_loss": float(np.mean(critic)), "actor_updates": len(actor)}
     if actor:
         out["actor_loss"] = float(np.mean(actor))
+    if takeovers:
+        out["q_guide"] = float(np.average(guide_q, weights=takeovers))
+        out["q_agent"] = float(np.average(agent_q, weights=takeovers))
     return out
 
 

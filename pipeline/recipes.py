@@ -35,6 +35,10 @@ class Method:
     """Prioritized replay favouring human-guided transitions (Hug-RL's mechanism)."""
     demonstrations: bool
     """Preload the demonstration dataset into the replay buffer (RLfD)."""
+    labeller: bool = False
+    """The surrogate labels every step it watches, at counterfactual speeds too, and the actor
+    is re-cloned on the labels: a scripted labeller's reference row, not the paper's method (a
+    person gives only takeovers)."""
 
     @property
     def pretrained(self) -> bool:
@@ -64,14 +68,21 @@ METHODS = {
     "rlfd": Method("RLfD", "cnn", None, guidance=False, prioritized=False, demonstrations=True),
     "td3": Method("Vanilla-RL (TD3)", "cnn", None, guidance=False, prioritized=False,
                   demonstrations=False),
+    "dagger": Method("DAgger (scripted labeller)", "pta", "tebc", guidance=True, prioritized=True,
+                     demonstrations=False, labeller=True),
 }  # fmt: skip
-"""The paper's RL methods, ``METHOD=`` of ``make finetune``."""
+"""The RL methods, ``METHOD=`` of ``make finetune``: the paper's, and ``dagger``, a reference row
+beyond it (:data:`BEYOND_PAPER`) that a script can give and a person cannot."""
 
 BASELINES = {"bc": Baseline("BC", "cnn"), "tebc": Baseline("TEBC", "pta")}
 """The paper's behaviour-cloning rows, ``POLICY=`` of ``make pretrain``."""
 
-TABLE_ROWS = ("td3", "rlfd", "hug-rl", "bc", "tebc", "pa-rlhg", "pta-rl", "pta-rlhg")
-"""Table II's rows, in the paper's order."""
+TABLE_ROWS = ("td3", "rlfd", "hug-rl", "bc", "tebc", "pa-rlhg", "pta-rl", "pta-rlhg", "dagger")
+"""Table II's rows: the paper's, in its order, then the rows beyond it (:data:`BEYOND_PAPER`)."""
+
+BEYOND_PAPER = ("dagger",)
+"""Rows of Table II that are not in the paper: reference methods, left out of the paper's
+ordering check and of its comparison table."""
 
 PAPER_NAMES = {
     **{name: b.paper_name for name, b in BASELINES.items()},
@@ -94,6 +105,36 @@ def actor_kind(policy: str, observation: str) -> str:
 
 
 @dataclass(frozen=True)
+class Guidance:
+    """How a guided method's runs are guided and re-cloned on one scenario."""
+
+    unguided_episodes: int | None = None
+    """The unguided episodes at the end of a run (None - the loop's default: 100, or the last
+    fifth of shorter runs)."""
+    label_every_step: bool = False
+    """The surrogate labels every step it watches, not only those it drives (a script's option)."""
+    danger_only: bool = False
+    """The surrogate takes over only in danger."""
+    speed_offsets: tuple[float, ...] = ()
+    """The surrogate's counterfactual speed labels [m/s offsets] (``--surrogate.speed_offsets``)."""
+    refits: int = 0
+    """Times a run clones its actor again on every label so far (``--refit.rounds``; 0 - never)."""
+    refit_steps: int = 4000
+    """Behaviour-cloning steps of each refit before the last."""
+    refit_final_steps: int | None = None
+    """Steps of the last refit, whose actor the run delivers (None - ``refit_steps``)."""
+    refit_final_scratch: bool = False
+    """Whether the last refit starts from fresh weights rather than the current actor."""
+    updates_per_step: float | None = None
+    """TD3 updates per step driven (None - the recipe's ``updates_per_step``)."""
+    takeover_margin: float = 0.0
+    """The critic's takeover ranking: the guide's action valued at least this much above the
+    agent's rejected one (``--td3.takeover_margin``; 0 - off)."""
+    unguided_every: int = 0
+    """Every this many episodes one runs without the guide (``--unguided_every``; 0 - none)."""
+
+
+@dataclass(frozen=True)
 class Recipe:
     """What the study trains with on one scenario, beyond the stages' own defaults."""
 
@@ -111,24 +152,12 @@ class Recipe:
     bc_steps: int = 4000
     """Behaviour-cloning gradient steps (batch 128)."""
     updates_per_step: float = 1.0
-    """Fine-tuning's TD3 updates per step driven, every method."""
-    guided_unguided_episodes: int | None = None
-    """Guided methods - the unguided episodes at the end of a run (None - the loop's default:
-    100, or the last fifth of shorter runs)."""
-    guided_label_every_step: bool = False
-    """Guided methods - the surrogate labels every step it watches, not only those it drives
-    (a script's option: a person gives only takeovers)."""
-    guided_danger_only: bool = False
-    """Guided methods - the surrogate takes over only in danger."""
-    guided_refits: int = 0
-    """Guided methods - times a run clones its actor again on every label so far, evenly spaced
-    over its guided episodes (``--refit.rounds``; 0 - never)."""
-    refit_steps: int = 4000
-    """Behaviour-cloning steps of each refit before the last."""
-    refit_final_steps: int | None = None
-    """Steps of the last refit, whose actor the run delivers (None - ``refit_steps``)."""
-    refit_final_scratch: bool = False
-    """Whether the last refit starts from fresh weights rather than the current actor."""
+    """Fine-tuning's TD3 updates per step driven, every method (unless its guidance says
+    otherwise)."""
+    guided: Guidance = Guidance()
+    """The paper's guided methods (pta-rlhg, pa-rlhg, hug-rl): takeovers only."""
+    dagger: Guidance | None = None
+    """The ``dagger`` reference row's guidance (None - no such row on this scenario)."""
 
     def record_defaults(self) -> dict:
         """``pipeline.record``'s options that this recipe sets."""
@@ -141,27 +170,49 @@ class Recipe:
             "steps": self.bc_steps,
         }
 
+    def offers(self, method: str) -> bool:
+        """Whether ``method`` has a recipe here (a labeller's row needs its ``dagger``)."""
+        return not METHODS[method].labeller or self.dagger is not None
+
+    def guidance(self, method: str) -> Guidance | None:
+        """The guidance of ``method`` (None - an unguided method), or a one-line ``ValueError``
+        for a labeller's row that this recipe has none for."""
+        if not METHODS[method].guidance:
+            return None
+        if not METHODS[method].labeller:
+            return self.guided
+        if self.dagger is None:
+            scenario = next((s for s, r in RECIPES.items() if r is self), "this scenario")
+            raise ValueError(f"{method} has no recipe on {scenario}")
+        return self.dagger
+
     def finetune_defaults(self, method: str) -> dict:
         """``pipeline.finetune``'s options of ``method`` on this recipe (nested as the config)."""
+        guidance = self.guidance(method)
         options: dict = {
             "observation": self.observation,
             "rear_vacancy": self.rear_vacancy,
             "density_low": self.density_low,
             "updates_per_step": self.updates_per_step,
         }
-        if not METHODS[method].guidance:
+        if guidance is None:
             return options
-        options["unguided_episodes"] = self.guided_unguided_episodes
+        if guidance.updates_per_step is not None:
+            options["updates_per_step"] = guidance.updates_per_step
+        options["unguided_episodes"] = guidance.unguided_episodes
+        options["unguided_every"] = guidance.unguided_every
+        options["td3"] = {"takeover_margin": guidance.takeover_margin}
         options["surrogate"] = {
-            "label_every_step": self.guided_label_every_step,
-            "danger_only": self.guided_danger_only,
+            "label_every_step": guidance.label_every_step,
+            "danger_only": guidance.danger_only,
+            "speed_offsets": list(guidance.speed_offsets),
         }
-        if self.guided_refits:
+        if guidance.refits > 0:
             options["refit"] = {
-                "rounds": self.guided_refits,
-                "steps": self.refit_steps,
-                "final_steps": self.refit_final_steps,
-                "final_scratch": self.refit_final_scratch,
+                "rounds": guidance.refits,
+                "steps": guidance.refit_steps,
+                "final_steps": guidance.refit_final_steps,
+                "final_scratch": guidance.refit_final_scratch,
             }
         return options
 
@@ -170,29 +221,36 @@ RECIPES = {
     "overtake": Recipe(demonstrations=20, rear_vacancy=0.3),
     "left_turn": Recipe(
         demonstrations=100,
-        updates_per_step=0.1,
-        guided_unguided_episodes=0,
-        guided_label_every_step=True,
-        guided_danger_only=True,
-        guided_refits=3,
-        refit_steps=4000,
-        refit_final_steps=12000,
-        refit_final_scratch=True,
+        updates_per_step=1.0,
+        guided=Guidance(),  # takeovers only, the loop's unguided tail
+        dagger=Guidance(
+            unguided_episodes=0,
+            label_every_step=True,
+            danger_only=True,
+            speed_offsets=(-3.0, -1.5, 1.5, 3.0),
+            refits=3,
+            refit_steps=4000,
+            refit_final_steps=12000,
+            refit_final_scratch=True,
+            updates_per_step=0.1,
+        ),
     ),
 }
-"""Each scenario's recipe.
+"""Each scenario's recipe. On both, the paper's guided methods (PTA-RLHG, PA-RLHG, Hug-RL) learn
+from the guide's takeovers only, with the loop's unguided tail: what a person can give.
 
 Overtaking: 20 demonstrations (under three minutes of driving) clone to a TEBC near 95% that
 the guide's takeovers have something to correct; 100 clone to about 98%, leaving fine-tuning
 nothing to show. Training traffic varies (a car from behind left out with chance 0.3, densities
-in [0.5, 1]) so that the test's 60-80% lies inside it.
+in [0.5, 1]) so that the test's 60-80% lies inside it. No ``dagger`` row.
 
-Left turn: the clone needs its 100 demonstrations. Guided runs follow a DAgger-like recipe: the
-surrogate takes over only in danger and labels every step (also at other ego speeds, its
-left-turn default ``speed_offsets``), so the agent drives into its own mistakes, labelled; three
-times a run the actor is cloned again on every label and the demonstrations, the last time
-afresh for 12000 steps (the actor the run delivers); no unguided tail. Every method makes one
-TD3 update per ten steps."""
+Left turn: the clone needs its 100 demonstrations; every method makes one TD3 update per step
+driven. The ``dagger`` reference row (beyond the paper) keeps the DAgger-like recipe the guided
+methods once followed, which a script can give and a person cannot: the surrogate takes over
+only in danger and labels every step, also at other ego speeds (``DAGGER_SPEED_OFFSETS`` of
+``guides.surrogate``), so the agent drives into its own mistakes, labelled; three times a run
+the actor is cloned again on every label and the demonstrations, the last time afresh for 12000
+steps (the actor the run delivers); no unguided tail; one TD3 update per ten steps."""
 
 
 def recipe(scenario: str) -> Recipe:

@@ -53,9 +53,12 @@ ROW_COLUMNS = (
     "interventions",
     "intervened_steps",
     "updates",
+    "actor_updates",
     "critic_loss",
     "actor_loss",
     "actor_lr",
+    "q_guide",
+    "q_agent",
 )
 """The columns of a run's ``episodes.csv``, one row per episode."""
 

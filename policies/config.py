@@ -23,9 +23,11 @@ OBJECT_KINDS = ("objects", "pooled")
 OBJECT_COLUMNS = 5
 """Columns of each row of the object-level state (the ego's row, then one per road user)."""
 
-OBJECT_ACTOR = {"d_model": 64, "layers": 2, "ff_dim": 128, "hidden": (128,)}
-"""The object-level kinds' defaults where they differ from the pixel actors': with at most 17
-tokens, a wider and deeper Transformer costs less than the pixel actor's 28 tokens."""
+OBJECT_ACTOR = {"d_model": 32, "layers": 2, "ff_dim": 64, "hidden": (128,)}
+"""The object-level kinds' defaults where they differ from the pixel actors': two Transformer
+blocks of width 32 over at most 17 tokens. Width 64 (and an MLP of 128) cloned the left turn no
+better (50 validation episodes: 42% against 54% at width 32) at twice the cost of a TD3 update
+(docs/experiments.md, 2026-12-22)."""
 
 
 def conv_output_size(size: int, kernel: int, stride: int) -> int:

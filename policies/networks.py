@@ -113,8 +113,11 @@ class TransformerBlock(nn.Module):
         masked out as keys, for the work of the present tokens alone."""
         query, key, value = self.split_heads(layout.unpack(self.qkv(self.norm(packed)), 0.0))
         scale = query.shape[-1] ** -0.5
-        weights = torch.softmax(query @ key.transpose(-1, -2) * scale + layout.key_bias, dim=-1)
-        attended = layout.pack((weights @ value).transpose(1, 2))
+        # Scores laid out (keys, queries): a softmax over the second-last axis of a dozen keys
+        # runs three times faster on the CPU than over the last (docs/benchmarks.md).
+        scores = key @ query.transpose(-1, -2) * scale + layout.key_bias
+        weights = torch.softmax(scores, dim=-2)
+        attended = layout.pack((weights.transpose(-1, -2) @ value).transpose(1, 2))
         return self.mlp(self.out(attended)) + packed
 
 
@@ -133,7 +136,7 @@ class TokenLayout:
         self.batch, self.count = present.shape
         self.index = present.reshape(-1).nonzero().squeeze(1)
         bias = torch.zeros(present.shape, dtype=torch.float32, device=present.device)
-        self.key_bias = bias.masked_fill(~present, float("-inf"))[:, None, None, :]
+        self.key_bias = bias.masked_fill(~present, float("-inf"))[:, None, :, None]
 
     def pack(self, tokens: torch.Tensor) -> torch.Tensor:
         """``(B, M, C)`` -> ``(P, C)``: the present tokens, in row-major order."""
@@ -376,20 +379,55 @@ class TwinCritic(CriticHeads):
 
 
 class ObjectTwinCritic(CriticHeads):
-    """TD3's two critics on the object-level state: each its own :class:`RoadUserEncoder`
-    (one Transformer block), its pooled tokens and the ego's row into its MLP head."""
+    """TD3's two critics on the object-level state, each a DeepSets network: every row (a road
+    user's beside the ego's; the ego's beside itself) embedded by its own two-layer MLP, the
+    present rows max-pooled, then its MLP head on [pooled rows, the ego's row, action].
+
+    No attention: the critic runs three times per update (its target, its step, the actor's
+    step) against the actor's twice, and a Transformer critic made the object-level update about
+    six times dearer than the actor alone (docs/benchmarks.md). Both critics are members 0 and 1
+    of batched layers, on the padded rows (at most 17: cheaper than packing at this size), and
+    their hidden layers are layer-normalised (without parameters, so the two share none), as
+    RLPD's critics are, which keeps Q on states far from the data in range.
+    """
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
-        self.encoders = nn.ModuleList(
-            RoadUserEncoder(config.d_model, config.heads, config.ff_dim, 1)
-            for _ in range(self.members)
+        width = config.d_model
+        self.embed = nn.ModuleList(
+            [
+                BatchedLinear(self.members, 2 * OBJECT_COLUMNS, width),
+                BatchedLinear(self.members, width, width),
+            ]
         )
-        self.make_heads(config.d_model + OBJECT_COLUMNS)
+        self.make_heads(width + OBJECT_COLUMNS)
 
     prepare = staticmethod(prepare_objects)
 
     def features(self, rows: torch.Tensor) -> torch.Tensor:
-        """Prepared object-level states -> ``(2, B, F)`` features of each critic."""
-        return torch.stack([torch.cat([e(rows), rows[:, 0]], dim=-1) for e in self.encoders])
+        """Prepared object-level states ``(B, 1 + N, 5)`` -> ``(2, B, F)`` features."""
+        used = (rows[:, 1:, -1] >= 0).any(dim=0).nonzero()
+        count = 1 + (int(used.max()) + 1 if len(used) else 0)
+        rows = rows[:, :count]
+        batch = rows.shape[0]
+        ego = rows[:, :1]
+        tokens = torch.cat([rows, ego.expand_as(rows)], dim=-1).reshape(1, batch * count, -1)
+        hidden = self.embed[1](F.relu(self.embed[0](tokens.expand(self.members, -1, -1))))
+        absent = (rows[:, :, -1] < 0) & (torch.arange(count, device=rows.device) > 0)
+        hidden = hidden.view(self.members, batch, count, -1).masked_fill(
+            absent[None, :, :, None], float("-inf")
+        )
+        pooled = hidden.amax(dim=2)
+        return torch.cat([pooled, ego[:, 0].expand(self.members, batch, -1)], dim=-1)
+
+    def head(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``(2, B, F)`` features and ``(B, A)`` action -> ``(2, B)`` Q values, each hidden
+        layer layer-normalised before its ReLU."""
+        action = action.to(features.dtype).expand(self.members, *action.shape)
+        hidden = torch.cat([features, action], dim=-1)
+        for index, layer in enumerate(self.layers):
+            if index:
+                hidden = F.relu(F.layer_norm(hidden, hidden.shape[-1:]))
+            hidden = layer(hidden)
+        return hidden.squeeze(-1)

@@ -15,6 +15,12 @@ One :meth:`TD3Learner.update` is one pass of Algorithm 1's update lines on a sam
   states it leaves to the agent (the surrogate's ``label_every_step``) teaches the actor there
   too, while the critic still learns the executed action.
 
+Beyond the paper, ``takeover_margin`` > 0 adds a takeover ranking to the critic loss (after PVP,
+Peng et al. 2023): where the guide took over, the agent's rejected proposal is valued at least
+the margin below the guide's action. Without it the critic sees only what the guide's action led
+to, and the penalty of Eq. 16 on that action makes it look worse than the agent's, whose
+consequence (a collision the guide prevented) never reaches the replay.
+
 Reward shaping (Eq. 16) happens where transitions are stored, not here: ``reward`` is used as is.
 """
 
@@ -25,6 +31,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -54,6 +61,13 @@ class TD3Config:
     """w_I of Eq. 15. The squared error is *summed* over the batch's intervention samples while
     ``-Q`` is averaged, as in the Hug-RL code (``3 * sum``): where there is human data the
     supervised term dominates (a batch mean would make it 128 times weaker at equal w_I)."""
+    takeover_margin: float = 0.0
+    """Takeover ranking, after PVP (Peng et al. 2023) - where a guide took over from the agent,
+    each critic is also pushed to value the guide's action at least this much above the agent's
+    rejected proposal (0 - off, Eq. 14 alone). A takeover says that the agent's action was the
+    worse, where the intervention hides what it would have led to."""
+    takeover_weight: float = 1.0
+    """Weight of the takeover ranking's squared hinge against the TD loss."""
     actor_warmup: int = 0
     """Critic updates before the first actor step. A fresh critic's action gradient is noise;
     followed by a pretrained actor it undoes the pretraining."""
@@ -71,6 +85,8 @@ class TD3Config:
             raise ValueError("learning rates and lr_decay must be positive")
         if min(self.policy_noise, self.noise_clip, self.w_intervention) < 0.0:
             raise ValueError("policy_noise, noise_clip and w_intervention must be non-negative")
+        if min(self.takeover_margin, self.takeover_weight) < 0.0:
+            raise ValueError("takeover_margin and takeover_weight must be non-negative")
 
 
 BATCH_KEYS = (
@@ -83,9 +99,10 @@ BATCH_KEYS = (
     "guide_action",
     "is_labelled",
     "weight",
+    "policy_action",
 )
-"""What :meth:`TD3Learner.update` reads from a batch (``guide_action``, ``is_labelled`` and
-``weight`` are optional)."""
+"""What :meth:`TD3Learner.update` reads from a batch (``guide_action``, ``is_labelled``,
+``weight`` and ``policy_action`` are optional)."""
 
 
 def per_sample(batch: dict[str, torch.Tensor], key: str, size: int) -> torch.Tensor:
@@ -139,8 +156,11 @@ class TD3Learner:
 
         Returns ``critic_loss`` (both critics' weighted squared TD errors, summed: their
         parameters are disjoint, so this is each critic minimising its own Eq. 14), ``q1_mean``,
-        ``q2_mean``, ``target_mean``, ``td_error_mean``, ``actor_updated`` (0 or 1) and, on actor
-        steps, ``actor_loss``. The per-sample TD errors are left in ``self.td_errors``.
+        ``q2_mean``, ``target_mean``, ``td_error_mean``, ``actor_updated`` (0 or 1), on actor
+        steps ``actor_loss``, and where the batch holds takeovers (``policy_action`` given)
+        ``takeover_samples``, ``q_guide`` and ``q_agent`` (:meth:`takeover_terms`; the ranking
+        loss, if on, is inside ``critic_loss``). The per-sample TD errors are left in
+        ``self.td_errors``.
         """
         batch = {
             key: torch.as_tensor(batch[key]).to(self.device) for key in BATCH_KEYS if key in batch
@@ -161,8 +181,12 @@ class TD3Learner:
         weight = per_sample(batch, "weight", size) if "weight" in batch else torch.ones_like(reward)
 
         target = self.critic_target_value(next_inputs, reward, done)
-        q1, q2 = self.critic.head(self.critic.features(inputs), action)
+        features = self.critic.features(inputs)
+        q1, q2 = self.critic.head(features, action)
         critic_loss = (weight * ((target - q1) ** 2 + (target - q2) ** 2)).mean()
+        takeover = self.takeover_terms(batch, features, q1, q2, is_intervention, action)
+        if "loss" in takeover:
+            critic_loss = critic_loss + self.config.takeover_weight * takeover.pop("loss")
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
@@ -176,6 +200,7 @@ class TD3Learner:
             "target_mean": target.mean().item(),
             "td_error_mean": float(self.td_errors.mean()),
             "actor_updated": 0.0,
+            **takeover,
         }
         if self.updates % self.config.policy_delay == 0:
             if self.updates > self.config.actor_warmup:
@@ -187,6 +212,39 @@ class TD3Learner:
                 metrics["actor_updated"] = 1.0
             self.soft_update()
         return metrics
+
+    def takeover_terms(
+        self,
+        batch: dict[str, torch.Tensor],
+        features: torch.Tensor,
+        q1: torch.Tensor,
+        q2: torch.Tensor,
+        is_intervention: torch.Tensor,
+        action: torch.Tensor,
+    ) -> dict:
+        """On the batch's takeover samples (the guide drove, the agent's rejected proposal is
+        known): ``q_guide`` and ``q_agent``, Q1 of the executed (guide's) action and of the
+        agent's, their count, and, with ``takeover_margin`` > 0, ``loss``: both critics' mean
+        ``relu(Q(s, a_agent) - Q(s, a_guide) + margin)^2`` (gradients reach both actions'
+        values: the guide's goes up as the agent's goes down). Empty without takeovers."""
+        if "policy_action" not in batch:
+            return {}
+        proposal = batch["policy_action"].float().reshape(action.shape)
+        rejected = (is_intervention > 0) & (proposal - action).abs().amax(dim=-1).gt(1e-6)
+        if not bool(rejected.any()):
+            return {}
+        chosen = rejected.nonzero().squeeze(1)
+        agent_q = self.critic.head(features[:, chosen], proposal[chosen])
+        guide_q = torch.stack([q1[chosen], q2[chosen]])
+        terms = {
+            "takeover_samples": float(len(chosen)),
+            "q_guide": guide_q[0].mean().item(),
+            "q_agent": agent_q[0].mean().item(),
+        }
+        if self.config.takeover_margin > 0.0:
+            gap = agent_q - guide_q + self.config.takeover_margin
+            terms["loss"] = F.relu(gap).pow(2).sum(dim=0).mean()
+        return terms
 
     @torch.no_grad()
     def critic_target_value(

@@ -14,6 +14,7 @@ from guides import SessionEnded, SurrogateConfig, SurrogateHuman
 from guides.display import YOU
 from guides.gamepad import PROFILES, Axis, GamepadGuide
 from guides.keyboard import KeyboardGuide
+from guides.surrogate import DAGGER_SPEED_OFFSETS
 from pipeline.record import RecordConfig
 from pipeline.rollout import run_episode
 from pipeline.session import guide_of, make_guide
@@ -361,4 +362,7 @@ def test_a_danger_only_surrogate_leaves_a_disagreeing_agent_be_until_danger():
     takeovers = [r != "" for r in rushing]
     assert not all(takeovers[takeovers.index(True) :])  # hands back once calm, though disagreeing
     guide = SurrogateHuman("left_turn", SurrogateConfig(danger_only=True))
+    assert guide.settings == {"danger_only": True}, "no speed labels by default"
+    offsets = SurrogateConfig(danger_only=True, speed_offsets=list(DAGGER_SPEED_OFFSETS))
+    guide = SurrogateHuman("left_turn", offsets)
     assert guide.settings == {"danger_only": True, "speed_offsets": [-3.0, -1.5, 1.5, 3.0]}

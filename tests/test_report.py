@@ -10,6 +10,7 @@ import pytest
 from evaluation.report import (
     ReportConfig,
     Run,
+    _paper_markdown,
     difference_interval,
     ordering,
     ordering_markdown,
@@ -130,6 +131,25 @@ def test_the_ordering_names_what_holds_what_fails_and_what_is_noise():
     held, failed = row.split(" | ")[2:4]
     assert "TEBC: +5.0" in held and "within noise" in held and "Hug-RL: -10.0" in failed
     assert "Hug-RL - PTA-RL: +18.0 ± 5.6, fails in the paper;" in text
+
+
+def test_the_dagger_row_comes_after_the_papers_and_is_left_out_of_its_ordering():
+    runs = [run_tested(s, [42, 40, 41], [4, 5, 4]) for s in range(3)]
+    runs += [run_tested(s, [48, 48, 49], [1, 1, 0], method="dagger") for s in range(3)]
+    runs.append(run_tested(0, [36, 37, 37], [10, 9, 9], method="tebc"))
+    table = table_ii(runs)
+    rows = table_markdown(table).splitlines()[2:]
+    assert [r.split(" | ")[0] for r in rows] == [
+        "| TEBC",
+        "| PTA-RLHG",
+        "| DAgger (scripted labeller)",
+    ]
+    pairs = ordering(table)
+    assert pairs and all("dagger" not in (p["method"], p["other"]) for p in pairs)
+    section = "\n".join(table_section({"road_users": table}, pairs, "test"))
+    assert "Beyond the paper, below its rows: DAgger (scripted labeller)" in section
+    paper = _paper_markdown(list(table))
+    assert "DAgger" not in paper and "| PTA-RLHG |" in paper, "no paper value for dagger"
 
 
 def test_table_ii_is_rebuilt_from_the_run_units_that_table_ii_json_keeps(tmp_path):

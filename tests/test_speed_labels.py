@@ -7,7 +7,7 @@ import pytest
 
 import scenarios
 from guides.base import SPEED_LABELS
-from guides.surrogate import SurrogateConfig, SurrogateHuman
+from guides.surrogate import DAGGER_SPEED_OFFSETS, SurrogateConfig, SurrogateHuman
 from pipeline.dataset import Frame, pad_speed_labels
 from pipeline.offline_data import load_transitions, with_speed_labels
 from pipeline.pretrain import PretrainConfig, pretrain
@@ -19,17 +19,27 @@ from scenarios.state import EGO_SCALES
 SPEED = list(EGO_SCALES).index("speed")
 
 
+def labelling() -> SurrogateConfig:
+    """The surrogate of the DAgger reference row: counterfactual speed labels (no default gives
+    them)."""
+    return SurrogateConfig(speed_offsets=list(DAGGER_SPEED_OFFSETS))
+
+
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
     root = tmp_path_factory.mktemp("data") / "left_turn-demos"
-    record(RecordConfig(scenario="left_turn", episodes=2, dataset=str(root), seed=5))
+    record(
+        RecordConfig(
+            scenario="left_turn", episodes=2, dataset=str(root), seed=5, surrogate=labelling()
+        )
+    )
     return root
 
 
 def test_each_speed_label_is_the_experts_pedal_at_that_speed_and_the_scene_is_untouched():
     env = gym.make(scenarios.ENV_IDS["left_turn"], frames=False)
     env.reset(seed=5)
-    surrogate = SurrogateHuman("left_turn")
+    surrogate = SurrogateHuman("left_turn", labelling())
     base = env.unwrapped
     checked = set()
     for step in range(60):
@@ -58,7 +68,7 @@ def test_speed_labels_change_nothing_the_episode_records():
         guide = SurrogateHuman("left_turn", SurrogateConfig(speed_offsets=offsets))
         return run_episode(env, guide, 0, 11)[0]
 
-    plain, labelled = drive([]), drive(None)
+    plain, labelled = drive([]), drive(list(DAGGER_SPEED_OFFSETS))
     assert len(plain) == len(labelled)
     for a, b in zip(plain, labelled, strict=True):
         np.testing.assert_array_equal(a.objects, b.objects)
@@ -74,6 +84,7 @@ def test_speed_offsets_are_checked():
     with pytest.raises(ValueError, match="at most 4"):
         SurrogateHuman("left_turn", SurrogateConfig(speed_offsets=[-2.0, -1.0, 1.0, 2.0, 3.0]))
     assert SurrogateHuman("overtake").speed_offsets == (), "overtaking gives none by default"
+    assert SurrogateHuman("left_turn").speed_offsets == (), "nor the left turn (a person can't)"
     with pytest.raises(ValueError, match="at most 4"):
         pad_speed_labels(np.zeros((5, 2)))
 

@@ -121,7 +121,8 @@ def test_profiles_and_overrides_are_checked():
         resolve(StudyConfig(methods=["sac"]))
     profile, root, datasets = resolve(StudyConfig(profile="paper"))
     trials = plan(profile, root, datasets)
-    assert len([t for t in trials if t.resumable]) == 6 * 3 * 2
+    # the paper's six methods on both scenarios, the dagger row on the left turn, three seeds
+    assert len([t for t in trials if t.resumable]) == (6 * 2 + 1) * 3
     for trial in trials:
         assert all(need in {t.name for t in trials} for need in trial.needs)
 
@@ -182,18 +183,27 @@ def test_every_stage_runs_its_scenarios_recipe():
         assert stage_config(trials[f"{scenario}/tebc"]).policy == "objects"
         assert stage_config(trials[f"{scenario}/bc"]).policy == "pooled"
         for method, spec in METHODS.items():
-            config = stage_config(trials[f"{scenario}/{method}-s0"])
+            name = f"{scenario}/{method}-s0"
+            if spec.labeller and scenario == "overtake":
+                assert name not in trials, "no dagger row on overtaking"
+                continue
+            config = stage_config(trials[name])
             assert config.observation == "objects" and config.density_low == 0.5
             assert config.rear_vacancy == record.rear_vacancy
-            assert config.updates_per_step == (0.1 if scenario == "left_turn" else 1.0)
-            dagger = spec.guidance and scenario == "left_turn"
-            assert config.surrogate.label_every_step == dagger, (scenario, method)
-            assert config.refit.rounds == (3 if dagger else 0), (scenario, method)
+            assert config.updates_per_step == (0.1 if spec.labeller else 1.0)
+            assert config.surrogate.label_every_step == spec.labeller, (scenario, method)
+            assert config.surrogate.danger_only == spec.labeller, (scenario, method)
+            offsets = [-3.0, -1.5, 1.5, 3.0] if spec.labeller else []
+            assert config.surrogate.speed_offsets == offsets, (scenario, method)
+            assert config.refit.rounds == (3 if spec.labeller else 0), (scenario, method)
             start = None if spec.init is None else str(root / scenario / spec.init)
             assert config.init == start
+        assert stage_config(trials[f"{scenario}/record"]).surrogate.speed_offsets == []
     fewer = {t.name: t for t in plan(*resolve(StudyConfig(refits=1, demos=5, bc_steps=7)))}
-    assert stage_config(fewer["left_turn/pta-rlhg-s0"]).refit.rounds == 1
+    assert stage_config(fewer["left_turn/dagger-s0"]).refit.rounds == 1
+    assert stage_config(fewer["left_turn/pta-rlhg-s0"]).refit.rounds == 0
     assert stage_config(fewer["overtake/pta-rlhg-s0"]).refit.rounds == 0
+    assert "--refit.rounds=1" not in fewer["left_turn/pta-rlhg-s0"].command
     assert stage_config(fewer["left_turn/record"]).episodes == 5
     assert stage_config(fewer["left_turn/bc"]).steps == 7
     with pytest.raises(ValueError, match="--refits must be 0 or more, got -1"):
@@ -225,6 +235,14 @@ def test_make_pretrain_and_finetune_with_no_options_train_what_the_study_trains(
     )  # fmt: skip
     run = Trial("left_turn/pta-rlhg-s0", tmp_path, finetune)
     assert recipe_of(stage_config(run)) == recipe_of(stage_config(trials[run.name]))
+    quick = {t.name: t for t in plan(*resolve(StudyConfig(profile="quick")))}
+    dagger = make_command(
+        "finetune", "SCENARIO=left_turn", "METHOD=dagger", "INIT=a", f"DEMOS={demos}",
+        "EPISODES=2",
+    )  # fmt: skip
+    run = Trial("left_turn/dagger-s0", tmp_path, dagger)
+    assert recipe_of(stage_config(run)) == recipe_of(stage_config(quick[run.name]))
+    assert stage_config(run).refit.rounds == 3, "the dagger row's recipe, through the same path"
     pretrain = make_command("pretrain", f"DATASET={demos}", f"OUT={tmp_path / 'tebc'}")
     bc = stage_config(Trial("left_turn/tebc", tmp_path, pretrain))
     study_bc = stage_config(trials["left_turn/tebc"])
@@ -270,12 +288,15 @@ def test_a_tiny_profiles_report_holds_every_method_and_both_scenarios(tmp_path):
         report_dir=str(tmp_path / "report"),
     )
     summary = study(config)
-    assert not summary["failed"] and len(summary["ran"]) == 2 * (1 + 2 + 6 + 8)
+    # per scenario: record, bc, tebc, six runs and eight tests; the dagger row's run and test
+    assert not summary["failed"] and len(summary["ran"]) == 2 * (1 + 2 + 6 + 8) + 2
     table = json.loads((Path(summary["report"]).parent / "table_ii.json").read_text())
     rows = table["road_users"]
-    assert set(rows) == {"td3", "rlfd", "hug-rl", "bc", "tebc", "pa-rlhg", "pta-rl", "pta-rlhg"}
+    assert set(rows) == {"td3", "rlfd", "hug-rl", "bc", "tebc", "pa-rlhg", "pta-rl", "pta-rlhg",
+                         "dagger"}  # fmt: skip
     for method, row in rows.items():
-        assert set(row) == {"overtake", "left_turn"}, method
+        scenarios = {"left_turn"} if method == "dagger" else {"overtake", "left_turn"}
+        assert set(row) == scenarios, method
     lines = summary["table"].splitlines()
     assert "left_turn Succ. (%)" in lines[0] and "overtake Succ. (%)" in lines[0]
-    assert len(lines) == 2 + 8
+    assert len(lines) == 2 + 9 and lines[-1].startswith("| DAgger (scripted labeller) |")

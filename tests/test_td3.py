@@ -219,3 +219,47 @@ def test_random_shift_translates_each_sample_within_the_pad():
         assert len(rows) == 1 and abs(rows.item() - 20) <= 4 and abs(cols.item() - 40) <= 4
         assert torch.equal(sample[0], sample[1])  # both frames of a stack move together
     assert len({tuple(torch.nonzero(s[0])[0].tolist()) for s in shifted}) > 10
+
+
+def takeover_batch(size: int = 32, seed: int = 0) -> dict:
+    """A batch in which the guide drove half the steps, overruling the agent's proposal."""
+    batch = make_batch(size, seed, interventions=0.5)
+    generator = torch.Generator().manual_seed(seed + 1)
+    proposal = torch.rand(size, 1, generator=generator) * 2 - 1
+    batch["policy_action"] = torch.where(
+        batch["is_intervention"][:, None], proposal, batch["action"]
+    )
+    return batch
+
+
+def guide_minus_agent(learner: TD3Learner, batch: dict) -> float:
+    """Mean Q1(s, a_guide) - Q1(s, a_agent) over the batch's takeovers."""
+    taken = batch["is_intervention"]
+    with torch.no_grad():
+        guide = learner.critic(batch["state"][taken], batch["action"][taken])[0]
+        agent = learner.critic(batch["state"][taken], batch["policy_action"][taken])[0]
+    return float((guide - agent).mean())
+
+
+def test_takeover_ranking_values_the_guides_action_above_the_agents():
+    batch = takeover_batch()
+    plain = make_learner(critic_lr=3e-3)
+    ranked = make_learner(critic_lr=3e-3, takeover_margin=2.0, takeover_weight=5.0)
+    for _ in range(100):
+        plain.update(batch)
+        metrics = ranked.update(batch)
+    assert metrics["takeover_samples"] == float(batch["is_intervention"].sum())
+    assert guide_minus_agent(ranked, batch) > 1.0
+    assert guide_minus_agent(ranked, batch) > guide_minus_agent(plain, batch) + 0.5
+
+
+def test_takeover_values_are_reported_only_where_the_guide_overruled_the_agent():
+    learner = make_learner()
+    metrics = learner.update(takeover_batch())
+    assert {"q_guide", "q_agent", "takeover_samples"} <= set(metrics)
+    # Demonstrations: the guide drove, but there was no agent to overrule (proposal = action).
+    demos = make_batch(interventions=1.0)
+    demos["policy_action"] = demos["action"].clone()
+    assert "takeover_samples" not in learner.update(demos)
+    with pytest.raises(ValueError, match="non-negative"):
+        TD3Config(takeover_margin=-1.0)
