@@ -94,9 +94,9 @@ PROFILES = {
     "paper": Profile(episodes=500, seeds=(0, 1, 2), test_episodes=50, test_seeds=3),
     "quick": Profile(episodes=60, seeds=(0, 1, 2), test_episodes=50, test_seeds=3,
                      probe_episodes={"overtake": 120, "left_turn": 20}),
-    "demo": Profile(episodes=150, seeds=(0,), test_episodes=50, test_seeds=1,
+    "demo": Profile(episodes=150, seeds=(0,), test_episodes=50, test_seeds=3,
                     scenarios=("overtake",), methods=("pta-rlhg",), baselines=("tebc",),
-                    probe_episodes={"overtake": 120}, bc_threads=2,
+                    probe_episodes={"overtake": 120, "left_turn": 20}, bc_threads=2,
                     finetune_threads={"left_turn": 2}),
 }  # fmt: skip
 """Three budgets over the same recipes. ``paper``: the paper's 500 episodes per run. ``quick``:
@@ -104,7 +104,7 @@ every method and seed on this 2-core machine. Both run every method of ``METHODS
 scenario's recipe has it: the paper's on both scenarios, the ``dagger`` reference row (beyond
 the paper) on the left turn only. ``demo``: the end-to-end pipeline on Overtake
 (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn), PTA-RLHG and TEBC only, one
-fine-tuning seed and one evaluation seed."""
+fine-tuning seed, tested on the 150 episodes of three evaluation seeds."""
 
 
 @dataclass

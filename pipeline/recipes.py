@@ -132,6 +132,10 @@ class Guidance:
     agent's rejected one (``--td3.takeover_margin``; 0 - off)."""
     unguided_every: int = 0
     """Every this many episodes one runs without the guide (``--unguided_every``; 0 - none)."""
+    actor_lr: float | None = None
+    """Actor learning rate (``--actor_lr``; None - the loop's: 2e-5 for a pretrained actor)."""
+    w_intervention: float | None = None
+    """w_I of Eq. 15 (``--td3.w_intervention``; None - Hug-RL's 3)."""
 
 
 @dataclass(frozen=True)
@@ -202,6 +206,10 @@ class Recipe:
         options["unguided_episodes"] = guidance.unguided_episodes
         options["unguided_every"] = guidance.unguided_every
         options["td3"] = {"takeover_margin": guidance.takeover_margin}
+        if guidance.w_intervention is not None:
+            options["td3"]["w_intervention"] = guidance.w_intervention
+        if guidance.actor_lr is not None:
+            options["actor_lr"] = guidance.actor_lr
         options["surrogate"] = {
             "label_every_step": guidance.label_every_step,
             "danger_only": guidance.danger_only,
@@ -222,7 +230,9 @@ RECIPES = {
     "left_turn": Recipe(
         demonstrations=100,
         updates_per_step=1.0,
-        guided=Guidance(),  # takeovers only, the loop's unguided tail
+        guided=Guidance(  # takeovers only, the loop's unguided tail
+            takeover_margin=1.0, unguided_every=3, actor_lr=2e-4, w_intervention=0.03
+        ),
         dagger=Guidance(
             unguided_episodes=0,
             label_every_step=True,

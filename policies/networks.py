@@ -107,45 +107,20 @@ class TransformerBlock(nn.Module):
         attended = F.scaled_dot_product_attention(query, key, value)
         return self.mlp(self.out(attended.transpose(1, 2).reshape(batch, count, width))) + tokens
 
-    def forward_packed(self, packed: torch.Tensor, layout: TokenLayout) -> torch.Tensor:
-        """The block on the present tokens only, ``(P, D)`` -> ``(P, D)`` (see
-        :class:`TokenLayout`): the same outputs as on the padded batch with its empty tokens
-        masked out as keys, for the work of the present tokens alone."""
-        query, key, value = self.split_heads(layout.unpack(self.qkv(self.norm(packed)), 0.0))
-        scale = query.shape[-1] ** -0.5
-        # Scores laid out (keys, queries): a softmax over the second-last axis of a dozen keys
-        # runs three times faster on the CPU than over the last (docs/benchmarks.md).
-        scores = key @ query.transpose(-1, -2) * scale + layout.key_bias
-        weights = torch.softmax(scores, dim=-2)
-        attended = layout.pack((weights.transpose(-1, -2) @ value).transpose(1, 2))
-        return self.mlp(self.out(attended)) + packed
-
-
-class TokenLayout:
-    """Where the present tokens of a padded ``(B, M)`` batch of road-user tokens sit.
-
-    Scenes show a few road users of the ``M`` rows a batch pads to (about a third of the rows
-    on the left turn are present): the token-wise layers (norm, projections, MLP) run on the
-    ``(P, D)`` matrix of the present tokens only, and attention on the padded ``(B, M)`` grid
-    with the empty keys masked. The attention is written out as matrix products: at a dozen
-    tokens they are cheaper on a CPU than the fused kernel (docs/benchmarks.md).
-    """
-
-    def __init__(self, present: torch.Tensor) -> None:
-        """``present``: ``(B, M)`` bool, the tokens that exist (each row has at least one)."""
-        self.batch, self.count = present.shape
-        self.index = present.reshape(-1).nonzero().squeeze(1)
-        bias = torch.zeros(present.shape, dtype=torch.float32, device=present.device)
-        self.key_bias = bias.masked_fill(~present, float("-inf"))[:, None, :, None]
-
-    def pack(self, tokens: torch.Tensor) -> torch.Tensor:
-        """``(B, M, C)`` -> ``(P, C)``: the present tokens, in row-major order."""
-        return tokens.reshape(self.batch * self.count, -1).index_select(0, self.index)
-
-    def unpack(self, packed: torch.Tensor, fill: float) -> torch.Tensor:
-        """``(P, C)`` -> ``(B, M, C)``, the empty tokens set to ``fill``."""
-        padded = packed.new_full((self.batch * self.count, packed.shape[-1]), fill)
-        return padded.index_copy(0, self.index, packed).view(self.batch, self.count, -1)
+    def forward_masked(self, tokens: torch.Tensor, key_bias: torch.Tensor) -> torch.Tensor:
+        """``(B, M, D)`` -> ``(B, M, D)`` with the empty tokens masked out as keys
+        (``key_bias``: ``(B, 1, M, 1)``, 0 where a token is present, -inf where not): the
+        present tokens' outputs are those of a batch without the empty ones. The attention is
+        written out as matrix products, which at a dozen tokens cost less on a CPU than the
+        fused kernel, with the scores laid out (keys, queries): a softmax over the second-last
+        axis of a dozen keys runs three times faster than over the last (docs/benchmarks.md).
+        """
+        batch, count, width = tokens.shape
+        query, key, value = self.split_heads(self.qkv(self.norm(tokens)))
+        scores = key @ query.transpose(-1, -2) * query.shape[-1] ** -0.5 + key_bias
+        attended = torch.softmax(scores, dim=-2).transpose(-1, -2) @ value
+        attended = attended.transpose(1, 2).reshape(batch, count, width)
+        return self.mlp(self.out(attended)) + tokens
 
 
 class Actor(nn.Module):
@@ -237,11 +212,16 @@ class RoadUserEncoder(nn.Module):
         ego, users = rows[:, :1], rows[:, 1 : 1 + count]
         beside = torch.cat([users, ego.expand_as(users)], dim=-1)
         ego_present = torch.ones_like(ego[..., 0], dtype=torch.bool)
-        layout = TokenLayout(torch.cat([ego_present, users[..., -1] >= 0], dim=1))
-        tokens = layout.pack(torch.cat([self.ego(ego), self.user(beside)], dim=1))
+        present = torch.cat([ego_present, users[..., -1] >= 0], dim=1)
+        absent = ~present
+        # Padded, not packed: at these sizes the gathers and scatters of packing the present
+        # tokens cost more than the empty tokens' arithmetic (docs/benchmarks.md).
+        key_bias = torch.zeros_like(rows[:, : 1 + count, 0]).masked_fill(absent, float("-inf"))
+        key_bias = key_bias[:, None, :, None]
+        tokens = torch.cat([self.ego(ego), self.user(beside)], dim=1)
         for block in self.blocks:
-            tokens = block.forward_packed(tokens, layout)
-        return layout.unpack(tokens, float("-inf")).amax(dim=1)
+            tokens = block.forward_masked(tokens, key_bias)
+        return tokens.masked_fill(absent[..., None], float("-inf")).amax(dim=1)
 
 
 class ObjectActor(nn.Module):

@@ -459,3 +459,37 @@ def test_each_checkpoint_keeps_its_actor_and_the_probe_draws_the_run(setup, tmp_
     assert twice[1]["same_as"] == inits["pta"] and "same_as" not in twice[2]
     counts = ("interventions", "steps", "success")
     assert [twice[1][k] for k in counts] == [twice[0][k] for k in counts]
+
+
+def test_unguided_episodes_interleave_and_the_rows_show_the_actor_steps_and_takeover_values(
+    setup, tmp_path
+):
+    _, demos, inits = setup
+    out = tmp_path / "interleaved"
+    finetune(
+        FinetuneConfig(
+            init=inits["pta"],
+            dataset=str(tmp_path / "interleaved-online"),
+            demonstrations=str(demos),
+            out=str(out),
+            episodes=4,
+            unguided_episodes=0,
+            unguided_every=2,
+            actor_warmup=0,
+            learning_starts=32,
+            random_steps=20,
+            td3=TD3Config(batch_size=16, takeover_margin=1.0),
+        )
+    )
+    table = rows(out)
+    assert [r["guided"] for r in table] == ["True", "False", "True", "False"]
+    updates = [int(r["updates"]) for r in table]
+    actor_steps = [int(r["actor_updates"]) for r in table]
+    # every second TD3 update steps the actor (policy_delay 2), none held back by a warm-up
+    assert sum(actor_steps) == updates[-1] // 2 > 0
+    # the 3-step clone is taken over from; its takeovers are sampled and their values logged
+    assert sum(int(r["interventions"]) for r in table) > 0
+    logged = [r for r in table if r["q_guide"]]
+    assert logged and all(r["q_agent"] for r in logged)
+    with pytest.raises(ValueError, match="unguided_every"):
+        checked_config(FinetuneConfig(unguided_every=-1))

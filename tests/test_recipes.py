@@ -88,7 +88,15 @@ def test_unguided_methods_take_no_guidance_and_the_left_turn_updates_every_step(
             options = recipe(scenario).finetune_defaults(method)
             assert "surrogate" not in options and "refit" not in options
             assert options["updates_per_step"] == 1.0
-    assert Guidance() == RECIPES["left_turn"].guided == RECIPES["overtake"].guided
+    assert RECIPES["overtake"].guided == Guidance()
+    # the left turn's guided methods: takeovers only, with the critic's fixes of 2026-12-22
+    assert RECIPES["left_turn"].guided == Guidance(
+        takeover_margin=1.0, unguided_every=3, actor_lr=2e-4, w_intervention=0.03
+    )
+    config = resolved("left_turn", "pta-rlhg")
+    assert (config.td3.takeover_margin, config.unguided_every) == (1.0, 3)
+    assert (config.actor_lr, config.td3.w_intervention) == (2e-4, 0.03)
+    assert resolved("overtake", "pta-rlhg").td3.takeover_margin == 0.0
 
 
 def test_recordings_give_no_speed_labels_by_default():
