@@ -104,7 +104,8 @@ class FinetuneConfig:
     """overtake or left_turn; on the command line its recipe (``pipeline.recipes``) gives the
     other options' defaults."""
     method: str = "pta-rlhg"
-    """One of METHODS - pta-rlhg, pta-rl, pa-rlhg, hug-rl, rlfd, td3."""
+    """One of METHODS - pta-rlhg, pta-rl, pa-rlhg, hug-rl, rlfd, td3, and dagger (a scripted
+    labeller's reference row, the left turn only)."""
     observation: str = "frames"
     """The policy state - frames (the method's pixel actor) or objects (the road users the frames
     show: the Transformer over them for pta methods, their pooled baseline for cnn ones)."""
