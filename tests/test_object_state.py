@@ -155,6 +155,7 @@ def test_a_dataset_recorded_earlier_is_refused_in_one_line(tmp_path, change, mes
 def test_object_actor_and_critics_learn_on_the_recorded_states(demos, one_thread):
     data = load_transitions(demos, observation="objects")
     config = PolicyConfig(kind="objects", scenario="left_turn", d_model=32, layers=1)
+    torch.manual_seed(0)  # the networks' initialisation, whatever tests ran before
     # gamma 0: the critics regress the recorded rewards, a fixed target they must fit
     learner = TD3Learner(make_actor(config), make_critic(config), TD3Config(seed=0, gamma=0.0))
     buffer = ReplayBuffer(len(data), state_shape=config.state_shape, state_dtype=np.float32, seed=0)
@@ -170,9 +171,13 @@ def test_object_actor_and_critics_learn_on_the_recorded_states(demos, one_thread
     batch = buffer.sample(len(data))
     before = [p.detach().clone() for p in learner.actor.parameters()]
     first = learner.update(batch)["critic_loss"]
-    for _ in range(300):
+    for _ in range(600):
         learner.update(buffer.sample(128))
-    assert learner.update(batch)["critic_loss"] < 0.5 * first
+    # Both critics' squared errors, against the best constant's (twice the rewards' variance):
+    # 600 updates bring it to about a fifth of either (0.32-0.44 over initialisation seeds 0-3).
+    constant = 2.0 * float(np.var(data.reward))
+    last = learner.update(batch)["critic_loss"]
+    assert last < 0.5 * first and last < 0.5 * constant, (first, constant, last)
     moved = [not torch.equal(a, b) for a, b in zip(before, learner.actor.parameters(), strict=True)]
     assert all(moved), "every actor parameter receives a gradient"
     action = learner.act(data.state[0])
