@@ -27,6 +27,7 @@ from pathlib import Path
 
 import draccus
 import numpy as np
+import torch
 
 from pipeline.cli import one_line_errors
 from pipeline.policy_eval import evaluate_policy, metrics
@@ -72,6 +73,10 @@ class EvaluateConfig:
     """Write videos of the first n failed and the first n successful episodes into out/videos/."""
     device: str = "auto"
     """auto|cpu|cuda; auto = CUDA when available."""
+    threads: int = 1
+    """Torch threads of the policy's forward passes on the CPU (one - a single state's forward
+    gains nothing from a second, and two tests side by side on two threads each oversubscribe a
+    2-core machine, 8 s per left-turn episode instead of 0.6 s, measured 2026-12-22)."""
     same_as: str | None = None
     """An earlier test's folder to reuse - where it tested equal weights under this protocol, its
     episodes are copied as this test's (naming it in ``same_as``) instead of driven again."""
@@ -90,7 +95,19 @@ def default_out(checkpoint: str) -> str:
 
 
 def evaluate(config: EvaluateConfig) -> dict:
-    """Drive the checkpoint through the protocol's episodes; write and return its metrics."""
+    """Drive the checkpoint through the protocol's episodes on ``config.threads`` torch threads
+    (the caller's count restored after); write and return its metrics."""
+    if config.threads < 1:
+        raise ValueError(f"--threads must be at least 1, got {config.threads}")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return evaluate_on_threads(config)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def evaluate_on_threads(config: EvaluateConfig) -> dict:
     check_test_size(config.episodes, config.seeds)
     protocol_named(config.protocol)
     if config.out is None:

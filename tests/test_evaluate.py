@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from evaluation.evaluate import EvaluateConfig, default_out, evaluate
 from pipeline.protocol import (
@@ -66,6 +67,20 @@ def test_the_validation_protocol_drives_its_own_episodes_and_says_so(tmp_path):
     assert "same_as" not in copied, "a validation test is never taken as the test protocol's"
     with pytest.raises(ValueError, match="--protocol must be one of validation, test"):
         evaluate(EvaluateConfig(**options, protocol="held_out", out=str(tmp_path / "x")))
+
+
+def test_a_test_drives_on_its_own_threads_and_gives_the_callers_back(tmp_path):
+    save_pretrained(make_actor(PolicyConfig(kind="cnn")), tmp_path / "run" / "pretrained_model")
+    options = dict(checkpoint=str(tmp_path / "run"), episodes=1, seeds=1, device="cpu")
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        evaluate(EvaluateConfig(**options, out=str(tmp_path / "eval")))
+        assert torch.get_num_threads() == 2
+        with pytest.raises(ValueError, match="--threads must be at least 1, got 0"):
+            evaluate(EvaluateConfig(**options, threads=0, out=str(tmp_path / "x")))
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_validation_and_test_seeds_are_apart_from_training_and_from_each_other():
