@@ -190,6 +190,14 @@ def prepare_objects(state: torch.Tensor) -> torch.Tensor:
     return state.to(torch.float32)
 
 
+def road_users_in_batch(rows: torch.Tensor) -> int:
+    """Road-user rows of ``(B, 1 + N, 5)`` object states up to the last one present anywhere in
+    the batch (a row's kind, its last column, is negative where it is empty): the rows after it
+    change no network's output, so the object networks leave them out."""
+    used = (rows[:, 1:, -1] >= 0).any(dim=0).nonzero()
+    return int(used.max()) + 1 if len(used) else 0
+
+
 class RoadUserEncoder(nn.Module):
     """Object-level state -> one feature vector: the ego's row and each road user's row (with
     the ego's row beside it, so that relative quantities are one linear layer away) embedded as
@@ -206,9 +214,7 @@ class RoadUserEncoder(nn.Module):
     def forward(self, rows: torch.Tensor) -> torch.Tensor:
         """``(B, 1 + N, 5)`` -> ``(B, d_model)``: row 0 is the ego's, the others road users
         whose last column (kind) is negative where the row is empty."""
-        # Rows after the last one present anywhere in the batch change nothing: leave them out.
-        used = (rows[:, 1:, -1] >= 0).any(dim=0).nonzero()
-        count = int(used.max()) + 1 if len(used) else 0
+        count = road_users_in_batch(rows)
         ego, users = rows[:, :1], rows[:, 1 : 1 + count]
         beside = torch.cat([users, ego.expand_as(users)], dim=-1)
         ego_present = torch.ones_like(ego[..., 0], dtype=torch.bool)
@@ -387,8 +393,7 @@ class ObjectTwinCritic(CriticHeads):
 
     def features(self, rows: torch.Tensor) -> torch.Tensor:
         """Prepared object-level states ``(B, 1 + N, 5)`` -> ``(2, B, F)`` features."""
-        used = (rows[:, 1:, -1] >= 0).any(dim=0).nonzero()
-        count = 1 + (int(used.max()) + 1 if len(used) else 0)
+        count = 1 + road_users_in_batch(rows)
         rows = rows[:, :count]
         batch = rows.shape[0]
         ego = rows[:, :1]

@@ -476,9 +476,7 @@ def test_unguided_episodes_interleave_and_the_rows_show_the_actor_steps_and_take
             unguided_episodes=0,
             unguided_every=2,
             actor_warmup=0,
-            learning_starts=32,
-            random_steps=20,
-            td3=TD3Config(batch_size=16, takeover_margin=1.0),
+            **{**SMALL, "td3": TD3Config(batch_size=16, takeover_margin=1.0)},
         )
     )
     table = rows(out)
