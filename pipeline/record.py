@@ -31,7 +31,6 @@ from pathlib import Path
 from tqdm import tqdm
 
 from guides import SessionEnded, SurrogateConfig
-from guides.perturb import PerturbConfig, PerturbedGuide
 from pipeline.cli import one_line_errors, parse_with_defaults
 from pipeline.dataset import scenario_features
 from pipeline.mcap_log import McapLog
@@ -80,9 +79,6 @@ class RecordConfig:
     the same."""
     surrogate: SurrogateConfig = field(default_factory=SurrogateConfig)
     """How the surrogate human behaves."""
-    perturb: PerturbConfig = field(default_factory=PerturbConfig)
-    """A held random push on the demonstrator's executed action, its command kept as the label
-    (DART; ``guides.perturb``): a person or the surrogate corrects for it. Default - none."""
     workers: int = 1
     """The surrogate's episodes driven at once, each worker a process with its own simulator;
     the dataset is the same as with one (episode k is reset with seed ``seed + k`` and the
@@ -91,7 +87,7 @@ class RecordConfig:
 
 def record(config: RecordConfig) -> dict:
     _check(config)
-    guide = _recording_guide(config)
+    guide = guide_of(config)
     env = _recording_env(config)
     base = env.unwrapped
     root = Path(config.dataset)
@@ -116,12 +112,6 @@ def record(config: RecordConfig) -> dict:
         if (root / "meta" / "info.json").exists():
             write_card(root, config.scenario, base.TASK)
     return {**stats, "dataset": str(root), "log": str(log.path)}
-
-
-def _recording_guide(config: RecordConfig):
-    """The demonstrator, its executed actions pushed where ``config.perturb`` asks."""
-    guide = guide_of(config)
-    return PerturbedGuide(guide, config.perturb) if config.perturb.std > 0 else guide
 
 
 def _recording_env(config: RecordConfig):
@@ -212,7 +202,7 @@ def _start_worker(config: RecordConfig, parent: int) -> None:
     _die_with(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the recorder's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    _WORKER.update(config=config, env=_recording_env(config), guide=_recording_guide(config))
+    _WORKER.update(config=config, env=_recording_env(config), guide=guide_of(config))
 
 
 PR_SET_PDEATHSIG = 1

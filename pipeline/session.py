@@ -107,8 +107,6 @@ def _guide_line(row: dict) -> str:
     if row["surrogate"]:
         labels = ", labelling every step" if settings.get("label_every_step") else ""
         labels += ", taking over only in danger" if settings.get("danger_only") else ""
-        if push := settings.get("perturbation"):
-            labels += f", pushed by {push['std']} held {push['hold']} steps (DART)"
         return f"surrogate (scripted stand-in, not a person{labels})"
     details = ", ".join(f"{key}={value}" for key, value in sorted(settings.items()))
     return f"{row['guide']} ({details})" if details else row["guide"]

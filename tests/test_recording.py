@@ -15,7 +15,6 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import scenarios
 from guides import SurrogateConfig, SurrogateHuman
-from guides.perturb import PerturbConfig, PerturbedGuide
 from pipeline.dataset import DatasetError, episode_columns, features_for, total_episodes
 from pipeline.mcap_log import McapLog, read_messages, summarize
 from pipeline.offline_data import load_transitions
@@ -314,40 +313,3 @@ def test_the_card_names_a_surrogate_that_takes_over_only_in_danger():
         "surrogate (scripted stand-in, not a person, labelling every step, "
         "taking over only in danger)"
     )
-
-
-def test_pushed_demonstrations_keep_the_command_as_label_and_the_push_held(tmp_path):
-    """DART (guides.perturb): the car executes the demonstrator's command plus a push held for
-    ``hold`` steps; the dataset's label is the command, and the card says so."""
-    root = tmp_path / "pushed"
-    config = RecordConfig(
-        scenario="left_turn",
-        episodes=1,
-        dataset=str(root),
-        duration=8.0,
-        surrogate=SurrogateConfig(action_noise=0.0),
-        perturb=PerturbConfig(std=0.4, hold=5, seed=3),
-    )
-    record(config)
-    data = load_transitions(root, observation="objects")
-    push = data.action[:, 0] - data.guide_action[:, 0]
-    inside = np.abs(data.action[:, 0]) < 1.0  # a push clipped at the pedal's end is not whole
-    blocks = np.arange(len(push)) // 5
-    for block in np.unique(blocks[inside]):
-        held = push[(blocks == block) & inside]
-        np.testing.assert_allclose(held, held[0], atol=1e-6)
-    assert np.abs(push).max() > 0.1 and len(np.unique(np.round(push[inside], 5))) > 1
-    assert "pushed by 0.4 held 5 steps (DART)" in (root / "README.md").read_text()
-
-
-def test_pushes_act_on_demonstrations_only():
-    """A takeover in fine-tuning executes the guide's own action, unpushed."""
-    env = gym.make(scenarios.ENV_IDS["left_turn"])
-    surrogate = SurrogateHuman("left_turn", SurrogateConfig(action_noise=0.0))
-    guide = PerturbedGuide(surrogate, PerturbConfig(std=0.5, hold=3))
-    braking = lambda obs: np.array([-1.0], np.float32)  # noqa: E731 - the guide takes over
-    frames, summary = run_episode(env, guide, 0, seed=2, agent=braking)
-    assert summary.interventions >= 1
-    for frame in frames:
-        expected = frame.guide_action if frame.is_intervention else np.float32([-1.0])
-        np.testing.assert_array_equal(frame.action, expected)
