@@ -55,6 +55,11 @@ class LearnerBenchConfig:
     scenes had, instead of random states with ``OBJECTS_PRESENT`` in every one."""
 
 
+OBJECTS_TD3_TARGET = 100.0
+"""TD3 updates/s the object-level learner must make at batch 128 on 2 threads on the left turn's
+recorded scenes (``--objects_dataset``): at one update per step the paper's 500 left-turn
+episodes of ~110 steps are 55,000 updates, about 9 minutes at this rate."""
+
 OBJECTS_PRESENT = 11
 """Road users in view in the object-level bench states: the most seen in a left-turn
 demonstration (50 cautious surrogate demonstrations; the median is 5)."""
@@ -240,6 +245,13 @@ def main() -> None:
         f"median of {config.repeats} runs of ~{config.seconds:g} s"
     )
     print(format_table(rows))
+    objects = next(row for row in rows if row["actor"] == "objects")
+    verdict = "met" if objects["td3_updates_per_s"] >= OBJECTS_TD3_TARGET else "NOT met"
+    scenes = "recorded scenes" if config.objects_dataset else "random scenes, not the target's"
+    print(
+        f"objects TD3: {objects['td3_updates_per_s']:.1f} updates/s on {scenes}, target >= "
+        f"{OBJECTS_TD3_TARGET:g} at batch 128 on 2 threads: {verdict}"
+    )
     disturbed = max((row["other_cores_max"] or 0.0) for row in rows)
     if disturbed > 0.05:
         print(f"\nwarning: other processes kept up to {disturbed:.2f} cores busy during a run")

@@ -23,11 +23,13 @@ OBJECT_KINDS = ("objects", "pooled")
 OBJECT_COLUMNS = 5
 """Columns of each row of the object-level state (the ego's row, then one per road user)."""
 
-OBJECT_ACTOR = {"d_model": 32, "layers": 2, "ff_dim": 64, "hidden": (128,)}
-"""The object-level kinds' defaults where they differ from the pixel actors': two Transformer
-blocks of width 32 over at most 17 tokens. Width 64 (and an MLP of 128) cloned the left turn no
-better (50 validation episodes: 42% against 54% at width 32) at twice the cost of a TD3 update
-(docs/experiments.md, 2026-12-22)."""
+OBJECT_ACTOR = {"d_model": 32, "layers": 1, "ff_dim": 64, "hidden": (128,)}
+"""The object-level kinds' defaults where they differ from the pixel actors': one Transformer
+block of width 32 over at most 17 tokens. Width 64 (and an MLP of 128) cloned the left turn no
+better (50 validation episodes: 42% against 54% at width 32) at twice the cost of a TD3 update;
+one block cloned and fine-tuned the left turn as well as two over three seeds each, and the
+actor's passes are most of a TD3 update, so one block makes 115 updates/s against 84 on two
+threads (docs/experiments.md, 2026-12-22)."""
 
 
 def conv_output_size(size: int, kernel: int, stride: int) -> int:

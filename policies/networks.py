@@ -227,7 +227,9 @@ class RoadUserEncoder(nn.Module):
         tokens = torch.cat([self.ego(ego), self.user(beside)], dim=1)
         for block in self.blocks:
             tokens = block.forward_masked(tokens, key_bias)
-        return tokens.masked_fill(absent[..., None], float("-inf")).amax(dim=1)
+        # In place, saving a copy of the tokens: no operation before it saved its output for the
+        # backward pass.
+        return tokens.masked_fill_(absent[..., None], float("-inf")).amax(dim=1)
 
 
 class ObjectActor(nn.Module):
@@ -400,7 +402,8 @@ class ObjectTwinCritic(CriticHeads):
         tokens = torch.cat([rows, ego.expand_as(rows)], dim=-1).reshape(1, batch * count, -1)
         hidden = self.embed[1](F.relu(self.embed[0](tokens.expand(self.members, -1, -1))))
         absent = (rows[:, :, -1] < 0) & (torch.arange(count, device=rows.device) > 0)
-        hidden = hidden.view(self.members, batch, count, -1).masked_fill(
+        # In place, as in RoadUserEncoder: baddbmm keeps its inputs, not its output.
+        hidden = hidden.view(self.members, batch, count, -1).masked_fill_(
             absent[None, :, :, None], float("-inf")
         )
         pooled = hidden.amax(dim=2)

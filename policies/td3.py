@@ -288,12 +288,11 @@ class TD3Learner:
 
     @torch.no_grad()
     def soft_update(self) -> None:
-        """Eq. 12: ``theta' <- tau theta + (1 - tau) theta'`` for actor and critics."""
+        """Eq. 12: ``theta' <- tau theta + (1 - tau) theta'`` for actor and critics, each network
+        in one multi-tensor call rather than a Python loop of per-parameter ``lerp_``."""
         for online, target in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
-            for parameter, target_parameter in zip(
-                online.parameters(), target.parameters(), strict=True
-            ):
-                target_parameter.lerp_(parameter, self.config.tau)
+            targets, onlines = list(target.parameters()), list(online.parameters())
+            torch._foreach_lerp_(targets, onlines, self.config.tau)
 
     def act(
         self, state: np.ndarray, noise_std: float = 0.0, rng: np.random.Generator | None = None
