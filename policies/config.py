@@ -28,8 +28,9 @@ OBJECT_ACTOR = {"d_model": 32, "layers": 1, "ff_dim": 64, "hidden": (128,)}
 block of width 32 over at most 17 tokens. Width 64 (and an MLP of 128) cloned the left turn no
 better (50 validation episodes: 42% against 54% at width 32) at twice the cost of a TD3 update;
 one block cloned and fine-tuned the left turn as well as two over three seeds each, and the
-actor's passes are most of a TD3 update, so one block makes 115 updates/s against 84 on two
-threads (docs/experiments.md, 2026-12-22)."""
+actor's passes are most of a TD3 update: with the pooling's fills in place, the learner bench's
+objects row makes 126.8 updates/s on two threads against 88.6 before (two blocks;
+docs/experiments.md, 2026-12-22)."""
 
 
 def conv_output_size(size: int, kernel: int, stride: int) -> int:
