@@ -6,6 +6,8 @@ STAMP := $(VENV)/.installed
 export XDG_RUNTIME_DIR ?= /tmp
 
 EPISODES ?= 50
+PERCEPTION ?= exact
+PERCEPTION_MODEL ?=
 SEED ?= 0
 SCENARIO ?= overtake
 DRIVER ?= expert
@@ -96,7 +98,19 @@ finetune: install
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/$(SCENARIO)/$(METHOD)-s$(SEED)) \
 		$(if $(filter 1 true yes,$(RESUME)),--resume=true) $(if $(filter 1 true yes,$(APPEND_TO_DEMOS)),--append_to_demos=true)
 
-## The paper's test protocol (no guidance, density 0.6-0.8, blind spot, disjoint seeds):
+## The perception stage: drive the scenario for (frame, objects) pairs, fit the detector that
+## gives the object-level policies their road users from the camera (docs/evaluation.md):
+## make perception SCENARIO=left_turn OUT=outputs/left_turn/perception; then its metrics on
+## held-out test frames: make perception-eval CHECKPOINT=outputs/left_turn/perception
+perception: install
+	$(PY) -m pipeline.perception --scenario=$(SCENARIO) --seed=$(SEED) \
+		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/$(SCENARIO)/perception)
+perception-eval: install
+	$(PY) -m evaluation.perception_eval --checkpoint=$(CHECKPOINT)
+
+## The paper's test protocol (no guidance, density 0.6-0.8, blind spot, disjoint seeds);
+## PERCEPTION=learned gives an object-level policy its road users from PERCEPTION_MODEL (default:
+## the checkpoint's perception/ folder) on the camera's frames instead of the simulator's list:
 ## make evaluate CHECKPOINT=outputs/overtake/tebc EPISODES=50 SEEDS=3 OUT=outputs/eval/overtake-pta-bc
 ## VIDEOS=n also films the first n failed and first n successful test episodes into OUT/videos/.
 SEEDS ?= 3
@@ -106,12 +120,13 @@ VIDEOS ?= 0
 PROTOCOL ?= test
 evaluate: install
 	$(PY) -m evaluation.evaluate --checkpoint=$(CHECKPOINT) --episodes=$(EPISODES) --seeds=$(SEEDS) --blind_spot=$(BLIND_SPOT) --protocol=$(PROTOCOL) --videos=$(VIDEOS) --device=$(DEVICE) \
+		--perception=$(PERCEPTION) $(if $(PERCEPTION_MODEL),--perception_model=$(PERCEPTION_MODEL)) \
 		$(if $(filter command line,$(origin OUT)),--out=$(OUT))
 
 ## Watch a dataset's episodes: an MP4 and a PNG per episode (docs/videos.md); EPISODE empty: all.
 ## make visualize DATASET=datasets/overtake-demos EPISODE=3 OUT=outputs/videos/overtake-demos
 EPISODE ?=
-.PHONY: visualize
+.PHONY: visualize perception perception-eval
 visualize: install
 	$(PY) -m evaluation.visualize --dataset=$(DATASET) $(if $(EPISODE),--episode=$(EPISODE)) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/videos/$(notdir $(DATASET)))

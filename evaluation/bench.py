@@ -40,10 +40,12 @@ class BenchConfig:
     """Which benchmarks to run (default - all of ``PARTS``)."""
 
 
-PARTS = ("simulator", "recording", "bc_data", "learner", "camera", "workers")
+PARTS = ("simulator", "recording", "bc_data", "learner", "camera", "perception", "workers")
 """simulator, recording (overtaking, one process), bc_data, learner, camera (the test
-protocol's step with and without the camera drawn), workers (left-turn recording, 1 and 2
-processes)."""
+protocol's step with and without the camera drawn), perception (the learned detector's frames/s,
+batched and one at a time), workers (left-turn recording, 1 and 2 processes)."""
+PERCEPTION_TARGET = 2000.0
+"""Frames/s the perception model must reach batched on two threads (issue 47's target)."""
 
 
 def camera_observation(camera) -> dict:
@@ -254,6 +256,45 @@ def bench_camera(config: BenchConfig) -> list[dict]:
     return rows
 
 
+def bench_perception(config: BenchConfig, batch: int = 256) -> list[dict]:
+    """Per scenario, the learned detector (``pipeline.perception``'s model for its camera; the
+    speed does not depend on the weights): frames/s on batches of ``batch`` frame pairs on two
+    threads, and milliseconds per single pair (a policy's step) on one thread; the median of
+    ``repeats``."""
+    import torch
+
+    from pipeline.perception import perception_config
+    from policies.perception import PerceptionModel
+
+    rows, threads = [], torch.get_num_threads()
+    for name in scenarios.ENV_IDS:
+        model = PerceptionModel(perception_config(name)).eval()
+        c = model.config
+        frames = torch.randint(0, 256, (batch, 2, c.height, c.width), dtype=torch.uint8)
+        speed = torch.rand(batch) * 10
+        batched, single = [], []
+        for _ in range(config.repeats):
+            torch.set_num_threads(2)
+            model.detect(frames, speed)
+            start = time.perf_counter()
+            model.detect(frames, speed)
+            batched.append(batch / (time.perf_counter() - start))
+            torch.set_num_threads(1)
+            start = time.perf_counter()
+            for k in range(50):
+                model.detect(frames[k : k + 1], speed[k : k + 1])
+            single.append((time.perf_counter() - start) / 50 * 1e3)
+        torch.set_num_threads(threads)
+        rows.append(
+            {
+                "scenario": name,
+                "batched_frames_per_s": statistics.median(batched),
+                "single_ms": statistics.median(single),
+            }
+        )
+    return rows
+
+
 def bench_workers(config: BenchConfig, episodes: int = 10) -> list[dict]:
     """Wall seconds to record ``episodes`` left-turn demonstrations with the surrogate, until
     the dataset is closed, with one and two driving processes (``pipeline.record --workers``)."""
@@ -309,6 +350,24 @@ def main() -> None:
                 f"| {row['scenario']} | {row['camera_steps_per_s']:.1f} | "
                 f"{row['no_camera_steps_per_s']:.1f} |"
             )
+    if "perception" in config.parts:
+        results["perception"] = bench_perception(config)
+        print(f"\nlearned perception, median of {config.repeats}")
+        print(
+            "| scenario | batch 256, 2 threads [frames/s] | one pair, 1 thread [ms] |\n"
+            "|---|---|---|"
+        )
+        for row in results["perception"]:
+            print(
+                f"| {row['scenario']} | {row['batched_frames_per_s']:.0f} | "
+                f"{row['single_ms']:.2f} |"
+            )
+        slowest = min(row["batched_frames_per_s"] for row in results["perception"])
+        verdict = "met" if slowest >= PERCEPTION_TARGET else "NOT met"
+        print(
+            f"perception: {slowest:.0f} frames/s at worst, "
+            f"target >= {PERCEPTION_TARGET:.0f}: {verdict}"
+        )
     if "workers" in config.parts:
         results["workers"] = bench_workers(config)
         print("\nleft-turn recording, surrogate, until the dataset is closed")

@@ -42,6 +42,7 @@ from pipeline.protocol import (
 )
 from policies.checkpoint import load_policy, weights_digest
 from policies.device import resolve_device
+from policies.perception import load_perception
 
 
 @dataclass
@@ -77,13 +78,30 @@ class EvaluateConfig:
     """Torch threads of the policy's forward passes on the CPU (one - a single state's forward
     gains nothing from a second, and two tests side by side on two threads each oversubscribe a
     2-core machine, 8 s per left-turn episode instead of 0.6 s, measured 2026-12-22)."""
+    perception: str = "exact"
+    """Where an object-level policy's road-user rows come from: exact (the simulator's list, the
+    upper reference) or learned (``perception_model`` on the camera's frames)."""
+    perception_model: str | None = None
+    """The perception checkpoint for ``--perception=learned`` (folder or Hub id; default - the
+    policy checkpoint's ``perception/`` folder)."""
     same_as: str | None = None
     """An earlier test's folder to reuse - where it tested equal weights under this protocol, its
     episodes are copied as this test's (naming it in ``same_as``) instead of driven again."""
 
 
-PROTOCOL_FIELDS = ("protocol", "episodes", "seeds", "density_low", "density_high", "blind_spot")
+PROTOCOL_FIELDS = (
+    "protocol",
+    "episodes",
+    "seeds",
+    "density_low",
+    "density_high",
+    "blind_spot",
+    "perception",
+    "perception_model",
+)
 """The settings two tests must share to have the same episodes (with the scenario and weights)."""
+FIELD_DEFAULTS = {"perception": "exact"}
+"""What a test written before a field existed ran with."""
 
 
 def default_out(checkpoint: str) -> str:
@@ -120,6 +138,7 @@ def evaluate_on_threads(config: EvaluateConfig) -> dict:
         checkpoint_folder(config.checkpoint), scenario=config.scenario, device=device
     )
     scenario = actor.config.scenario
+    perception = perception_for(config, actor)
     digest = weights_digest(actor)
     earlier = same_test(config, scenario, digest)
     if earlier is not None:
@@ -144,6 +163,7 @@ def evaluate_on_threads(config: EvaluateConfig) -> dict:
             densities=densities,
             blind_spot=blind_spot,
             observer=recorder,
+            perception=perception,
         )
         rows += [{"evaluation_seed": seed, **row} for row in seed_rows]
         per_seed.append(
@@ -176,6 +196,28 @@ def evaluate_on_threads(config: EvaluateConfig) -> dict:
     return result
 
 
+def perception_for(config: EvaluateConfig, actor) -> torch.nn.Module | None:
+    """The perception model ``--perception`` asks for (None - the exact object list), its
+    folder recorded in ``config.perception_model``."""
+    if config.perception == "exact":
+        if config.perception_model is not None:
+            raise ValueError("--perception_model needs --perception=learned")
+        return None
+    if config.perception != "learned":
+        raise ValueError(f"--perception must be exact or learned, got {config.perception!r}")
+    if actor.config.observation != "objects":
+        raise ValueError("--perception=learned serves object-level policies; this one reads frames")
+    if config.perception_model is None:
+        config.perception_model = str(Path(checkpoint_folder(config.checkpoint)) / "perception")
+    model = load_perception(config.perception_model)
+    if (model.config.width, model.config.height) != (actor.config.width, actor.config.height):
+        raise ValueError(
+            f"the perception model reads {model.config.width}x{model.config.height} frames, "
+            f"the policy's scenario {actor.config.width}x{actor.config.height}"
+        )
+    return model
+
+
 def same_test(config: EvaluateConfig, scenario: str, digest: str) -> dict | None:
     """The result in ``config.same_as`` if it tested these weights (``digest``) on ``scenario``
     under this protocol and no videos are asked for; None otherwise."""
@@ -186,7 +228,10 @@ def same_test(config: EvaluateConfig, scenario: str, digest: str) -> dict | None
         raise FileNotFoundError(f"--same_as: {path} is missing (give a test's folder)")
     earlier = json.loads(path.read_text())
     protocol = earlier.get("protocol", {})
-    same = all(protocol.get(name) == getattr(config, name) for name in PROTOCOL_FIELDS)
+    same = all(
+        protocol.get(name, FIELD_DEFAULTS.get(name)) == getattr(config, name)
+        for name in PROTOCOL_FIELDS
+    )
     if same and earlier.get("scenario") == scenario and earlier.get("weights_digest") == digest:
         return earlier
     return None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from scenarios.base import STATE_FIELDS
 from scenarios.state import FrameStacker, object_state
 
 
@@ -14,10 +15,16 @@ class PolicyAgent:
     uses, so the actor sees identical tensors in both.
 
     ``noise_std`` adds Gaussian exploration noise (clipped to [-1, 1]); ``rng`` makes it
-    reproducible."""
+    reproducible. With ``perception`` (a ``policies.perception.PerceptionModel``), an
+    object-level actor's road-user rows come from that model applied to the camera's two frames
+    and the ego's odometer speed: ``observation["objects"]`` is never read."""
 
     def __init__(
-        self, actor: torch.nn.Module, noise_std: float = 0.0, rng: np.random.Generator | None = None
+        self,
+        actor: torch.nn.Module,
+        noise_std: float = 0.0,
+        rng: np.random.Generator | None = None,
+        perception: torch.nn.Module | None = None,
     ) -> None:
         self.actor, self.noise_std = actor, noise_std
         # where the actor's weights are (an actor without weights runs on the CPU)
@@ -26,14 +33,23 @@ class PolicyAgent:
         self.frames = FrameStacker()
         config = getattr(actor, "config", None)  # a bare module reads frames
         self.reads_objects = getattr(config, "observation", "frames") == "objects"
+        self.perception = perception.eval() if perception is not None else None
+        if perception is not None and not self.reads_objects:
+            raise ValueError("a perception model serves an object-level actor, not a frames actor")
         self.last_state: np.ndarray | None = None
+        self.last_objects: np.ndarray | None = None
 
     def reset(self) -> None:
         self.frames = FrameStacker()
 
     @torch.inference_mode()
     def __call__(self, observation: dict) -> np.ndarray:
-        if self.reads_objects:
+        if self.perception is not None:
+            frames = self.frames(observation["image"])
+            speed = float(observation["state"][STATE_FIELDS.index("speed")])
+            self.last_objects = self.perception.detect_numpy(frames, speed)
+            self.last_state = object_state(self.last_objects, observation["state"])
+        elif self.reads_objects:
             self.last_state = object_state(observation["objects"], observation["state"])
         else:
             self.last_state = self.frames(observation["image"])

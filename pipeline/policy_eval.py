@@ -58,10 +58,12 @@ def evaluate_policy(
     blind_spot: bool | str = False,
     progress: bool = True,
     observer: EpisodeObserver | None = None,
+    perception: torch.nn.Module | None = None,
 ) -> list[dict]:
     """One row per episode of ``actor``: outcome, survival distance, return and smoothness.
-    The camera is drawn only for a policy on the frames, or for ``observer``'s films."""
-    agent = PolicyAgent(actor.eval())
+    The camera is drawn only for a policy on the frames or through ``perception`` (see
+    :class:`PolicyAgent`), or for ``observer``'s films."""
+    agent = PolicyAgent(actor.eval(), perception=perception)
     return drive_unguided(
         lambda env: agent,
         scenario,
@@ -70,7 +72,7 @@ def evaluate_policy(
         blind_spot,
         progress,
         observer=observer,
-        frames=not agent.reads_objects or observer is not None,
+        frames=not agent.reads_objects or perception is not None or observer is not None,
     )
 
 

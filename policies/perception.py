@@ -1,0 +1,333 @@
+"""A learned perception stage: two camera frames in, the object rows the policies read out.
+
+The object-level actors read ``observation["objects"]``: the road users the frame shows, as
+positions and velocities relative to the ego (``scenarios.base.ROAD_USER_FIELDS``). The simulator
+gives that list exactly; this model estimates it from the pixels alone, so that a policy can drive
+from the camera. It is a CenterNet-style detector (Zhou et al. 2019, "Objects as Points") sized
+for a CPU:
+
+- the policy state's two grayscale frames (older first) are folded into
+  ``stride x stride`` cells (no pixel is dropped: each cell's channels hold its pixels), then a
+  1x1 and two 3x3 convolutions run on the cell grid, channels last;
+- per cell, a heatmap for each kind (car, pedestrian) peaks at the cell holding a road user's
+  centre; a regression gives the centre's position inside the cell and the road user's velocity
+  relative to the ego's (its motion between the two frames);
+- the ego's own velocity (the frames are world-aligned, so the ego's heading turns it) comes from
+  the features at the ego's cells and its odometer speed, and is added to every relative velocity;
+- decoding keeps each heatmap's local maxima above ``threshold``, nearest first, in the
+  ``(rows, 5)`` layout of ``observation["objects"]``.
+
+A road user whose centre lies outside the frame (a car half in view) is assigned the border cell
+nearest its centre, with an offset beyond the cell. Policies know no simulator: the camera's
+geometry comes in :class:`PerceptionConfig`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from policies.checkpoint import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    CheckpointError,
+    resolve,
+    write_atomically,
+)
+
+FORMAT = "pta-rlhg-perception"
+"""Value of ``format`` in a perception checkpoint's ``config.json``."""
+FORMAT_VERSION = 1
+
+KINDS = ("car", "pedestrian")
+"""The heatmap channels, in the order of the object rows' ``kind`` (0 car, 1 pedestrian)."""
+
+
+@dataclass
+class PerceptionConfig:
+    """The camera the model reads and the detector's size."""
+
+    width: int = 80
+    """Frame width [px]."""
+    height: int = 45
+    """Frame height [px]."""
+    scaling: float = 1.75
+    """Pixels per metre."""
+    centering: tuple[float, float] = (0.3, 0.5)
+    """Where the ego sits in the frame, as fractions of width and height."""
+    stride: int = 4
+    """Pixels per cell side: the heatmap's resolution (4: two stride-2 convolutions)."""
+    channels: int = 32
+    """Feature channels of the cell grid."""
+    rows: int = 16
+    """Rows of the object table (``ROAD_USER_ROWS``)."""
+    position_scale: float = 40.0
+    """Metres per unit of the rows' ``dx, dy``."""
+    velocity_scale: float = 10.0
+    """m/s per unit of the rows' ``vx, vy`` (and of the ego's speed input)."""
+    threshold: float = 0.3
+    """Heatmap score above which a local maximum is a detection."""
+    sigma: float = 0.75
+    """Std of the Gaussian around each centre cell in the training heatmap [cells]."""
+
+    def __post_init__(self) -> None:
+        if min(self.width, self.height, self.channels, self.rows) < 1:
+            raise ValueError("width, height, channels and rows must be at least 1")
+        if self.stride != 4:
+            raise ValueError(
+                f"cells are 4 pixels (two stride-2 convolutions), got stride {self.stride}"
+            )
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"threshold must be in (0, 1), got {self.threshold}")
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """Cells ``(rows, columns)`` of the heatmap (the frame padded to whole cells)."""
+        return _conv_out(_conv_out(self.height)), _conv_out(_conv_out(self.width))
+
+    @property
+    def ego_pixel(self) -> tuple[float, float]:
+        """The ego's position in the frame, ``(x, y)`` pixels."""
+        return self.centering[0] * self.width, self.centering[1] * self.height
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> PerceptionConfig:
+        values = dict(values)
+        values["centering"] = tuple(values["centering"])
+        return cls(**values)
+
+
+def _conv_out(size: int) -> int:
+    """Output size of a 3x3, stride-2, padding-1 convolution."""
+    return (size - 1) // 2 + 1
+
+
+class PerceptionModel(nn.Module):
+    """``forward(frames, speed)`` -> heatmap logits ``(B, 2, h, w)``, regression ``(B, 4, h,
+    w)`` (centre offset in the cell [cells], velocity relative to the ego / ``velocity_scale``)
+    and the ego's velocity ``(B, 2)`` / ``velocity_scale``; :meth:`detect` decodes them into
+    object rows. ``frames`` is the paper's policy state: ``(B, 2, H, W)`` uint8 grayscale, older
+    frame first (``scenarios.state.policy_state``)."""
+
+    def __init__(self, config: PerceptionConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config.channels
+        # two stride-2 convolutions on the pixels (edges and their motion between the frames are
+        # found at the pixel scale, the same everywhere), then the cell grid's 3x3 context
+        self.stem = nn.Sequential(
+            nn.Conv2d(2, c // 2, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(c // 2, c, 3, stride=2, padding=1),
+        )
+        self.body = nn.Sequential(
+            nn.ReLU(),
+            nn.Conv2d(c, c, 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(c, c, 3, padding=1),
+            nn.ReLU(),
+        )
+        self.heads = nn.Conv2d(c, len(KINDS) + 4, 1)
+        with torch.no_grad():  # CenterNet's prior: few cells hold a centre
+            self.heads.bias[: len(KINDS)].fill_(-4.0)
+        h, w = config.grid
+        ex, ey, s = *config.ego_pixel, config.stride
+        col, row = min(int(ex // s), w - 1), min(int(ey // s), h - 1)
+        self.ego_cells = (slice(max(row - 1, 0), row + 2), slice(max(col - 1, 0), col + 2))
+        ego_inputs = (
+            c
+            * (self.ego_cells[0].stop - self.ego_cells[0].start)
+            * (self.ego_cells[1].stop - self.ego_cells[1].start)
+        )
+        self.ego_head = nn.Sequential(nn.Linear(ego_inputs + 1, 64), nn.ReLU(), nn.Linear(64, 2))
+        self.to(memory_format=torch.channels_last)
+
+    def forward(
+        self, frames: torch.Tensor, speed: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        pixels = frames.float().mul_(1.0 / 255.0).contiguous(memory_format=torch.channels_last)
+        features = self.body(self.stem(pixels))
+        out = self.heads(features)
+        ego = features[:, :, self.ego_cells[0], self.ego_cells[1]].flatten(1)
+        speed = speed.reshape(-1, 1).float() / self.config.velocity_scale
+        ego_velocity = self.ego_head(torch.cat([ego, speed], dim=1))
+        return out[:, : len(KINDS)], out[:, len(KINDS) :], ego_velocity
+
+    @torch.inference_mode()
+    def detect(self, frames: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        """Object rows ``(B, rows, 5)`` float32 (``dx, dy, vx, vy, kind``, nearest first, empty
+        rows' kind -1) from ``(B, 2, H, W)`` uint8 frames and the ego's speed ``(B,)`` [m/s]."""
+        heatmap, regression, ego_velocity = self(frames, speed)
+        return decode(heatmap, regression, ego_velocity, self.config)
+
+    def detect_numpy(self, state: np.ndarray, speed: float) -> np.ndarray:
+        """One policy state (``(2, H, W)`` uint8) and speed [m/s] -> ``(rows, 5)`` float32."""
+        frames = torch.from_numpy(np.ascontiguousarray(state))[None]
+        return self.detect(frames, torch.tensor([speed], dtype=torch.float32))[0].numpy()
+
+
+def decode(
+    heatmap: torch.Tensor,
+    regression: torch.Tensor,
+    ego_velocity: torch.Tensor,
+    config: PerceptionConfig,
+    candidates: int = 64,
+) -> torch.Tensor:
+    """The model's outputs -> object rows ``(B, rows, 5)``: each heatmap's 3x3 local maxima
+    whose score passes ``threshold`` (at most the ``candidates`` best), the ``rows`` nearest to
+    the ego, in one batched pass."""
+    score = torch.sigmoid(heatmap)
+    peaks = score * (score == F.max_pool2d(score, 3, stride=1, padding=1))
+    b, kinds, h, w = peaks.shape
+    best, flat = peaks.reshape(b, -1).topk(min(candidates, kinds * h * w), dim=1)
+    kind, cell = flat // (h * w), flat % (h * w)
+    row, col = cell // w, cell % w
+    values = regression.reshape(b, 4, h * w).gather(2, cell[:, None].expand(b, 4, -1))
+    s, (ex, ey) = config.stride, config.ego_pixel
+    metres = config.scaling * config.position_scale
+    dx = ((col + values[:, 0]) * s - ex) / metres
+    dy = ((row + values[:, 1]) * s - ey) / metres
+    vx = values[:, 2] + ego_velocity[:, :1]
+    vy = values[:, 3] + ego_velocity[:, 1:]
+    kept = best > config.threshold
+    distance = torch.where(kept, dx**2 + dy**2, torch.full_like(dx, float("inf")))
+    order = distance.argsort(dim=1)[:, : config.rows]
+    found = torch.stack([dx, dy, vx, vy, kind.to(dx.dtype)], dim=2)
+    found = found.gather(1, order[:, :, None].expand(-1, -1, 5))
+    found[~kept.gather(1, order)] = torch.tensor([0.0, 0.0, 0.0, 0.0, -1.0])
+    if found.shape[1] < config.rows:  # a grid smaller than the table
+        empty = torch.zeros(b, config.rows - found.shape[1], 5)
+        empty[:, :, 4] = -1.0
+        found = torch.cat([found, empty], dim=1)
+    return found.float()
+
+
+def targets(
+    objects: np.ndarray, ego_velocity: np.ndarray, config: PerceptionConfig
+) -> dict[str, np.ndarray]:
+    """Training targets from the exact object rows ``(B, rows, 5)`` and the ego's world velocity
+    ``(B, 2)`` [m/s]: ``heatmap`` (B, 2, h, w) Gaussians around each centre cell (1 at the cell),
+    and per road user its ``index`` (sample, row, column), ``kind``, ``offset`` [cells] and
+    ``velocity`` relative to the ego / ``velocity_scale``."""
+    h, w = config.grid
+    s, (ex, ey) = config.stride, config.ego_pixel
+    heatmap = np.zeros((len(objects), len(KINDS), h, w), np.float32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    index, kinds, offsets, velocities = [], [], [], []
+    for i, table in enumerate(np.asarray(objects, np.float32)):
+        for dx, dy, vx, vy, kind in table[table[:, 4] >= 0]:
+            x = ex + dx * config.position_scale * config.scaling
+            y = ey + dy * config.position_scale * config.scaling
+            col = int(np.clip(x // s, 0, w - 1))
+            row = int(np.clip(y // s, 0, h - 1))
+            k = int(kind)
+            gauss = np.exp(-((xx - col) ** 2 + (yy - row) ** 2) / (2 * config.sigma**2))
+            heatmap[i, k] = np.maximum(heatmap[i, k], gauss)
+            index.append((i, row, col))
+            kinds.append(k)
+            offsets.append((x / s - col, y / s - row))
+            relative = np.array([vx, vy]) - ego_velocity[i] / config.velocity_scale
+            velocities.append(relative)
+    return {
+        "heatmap": heatmap,
+        "index": np.asarray(index, np.int64).reshape(-1, 3),
+        "kind": np.asarray(kinds, np.int64),
+        "offset": np.asarray(offsets, np.float32).reshape(-1, 2),
+        "velocity": np.asarray(velocities, np.float32).reshape(-1, 2),
+    }
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """CenterNet's penalty-reduced focal loss (alpha 2, beta 4), normalised by the centres."""
+    p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    centre = target.eq(1.0).float()
+    positive = -((1 - p) ** 2) * torch.log(p) * centre
+    negative = -((1 - target) ** 4) * p**2 * torch.log(1 - p) * (1 - centre)
+    return (positive.sum() + negative.sum()) / centre.sum().clamp(min=1.0)
+
+
+def perception_loss(
+    model: PerceptionModel,
+    frames: torch.Tensor,
+    speed: torch.Tensor,
+    target: dict[str, torch.Tensor],
+    ego_velocity: torch.Tensor,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Heatmap focal loss, plus L1 on each road user's centre offset and on its absolute
+    velocity (the relative head plus the ego head) and on the ego's velocity, which the frames'
+    world alignment lets the ego cells read."""
+    heatmap, regression, ego = model(frames, speed)
+    loss_heatmap = focal_loss(heatmap, target["heatmap"])
+    terms = {"heatmap": loss_heatmap.item()}
+    loss = loss_heatmap
+    if len(target["index"]):
+        i, row, col = target["index"].unbind(1)
+        predicted = regression[i, :, row, col]
+        loss_offset = F.l1_loss(predicted[:, :2], target["offset"])
+        scaled_ego = ego_velocity / model.config.velocity_scale
+        absolute = predicted[:, 2:] + ego[i]
+        loss_velocity = F.l1_loss(absolute, target["velocity"] + scaled_ego[i])
+        loss = loss + loss_offset + loss_velocity
+        terms.update(offset=loss_offset.item(), velocity=loss_velocity.item())
+    loss_ego = F.l1_loss(ego, ego_velocity / model.config.velocity_scale)
+    terms["ego"] = loss_ego.item()
+    return loss + loss_ego, terms
+
+
+def save_perception(
+    model: PerceptionModel, path: str | os.PathLike, extra: dict | None = None
+) -> Path:
+    """Write ``model`` as ``config.json`` (the :class:`PerceptionConfig`, the format marker and
+    ``extra``, e.g. what it was trained on) and ``model.safetensors``; returns the folder."""
+    folder = Path(path)
+    folder.mkdir(parents=True, exist_ok=True)
+    weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    config = {"format": FORMAT, "format_version": FORMAT_VERSION, **model.config.to_dict()}
+    if extra:
+        config["trained"] = extra
+    text = json.dumps(config, indent=2) + "\n"
+    write_atomically(
+        folder / WEIGHTS_FILE, lambda t: save_file(weights, t, metadata={"format": "pt"})
+    )
+    write_atomically(folder / CONFIG_FILE, lambda t: t.write_text(text))
+    return folder
+
+
+def load_perception(path_or_repo_id: str | os.PathLike) -> PerceptionModel:
+    """The perception model saved at a folder or Hub repo id, in eval mode; a missing, foreign
+    or corrupt checkpoint raises :class:`CheckpointError` naming the path."""
+    folder = resolve(path_or_repo_id)
+    path = folder / CONFIG_FILE
+    try:
+        values = json.loads(path.read_text())
+    except FileNotFoundError as error:
+        raise CheckpointError(f"{path} is missing") from error
+    except (OSError, ValueError) as error:
+        raise CheckpointError(f"{path} is not readable JSON: {error}") from error
+    if not isinstance(values, dict) or values.pop("format", None) != FORMAT:
+        raise CheckpointError(f"{path} is not a perception checkpoint (format {FORMAT!r} missing)")
+    if values.pop("format_version", None) != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path} has another format_version; this code reads {FORMAT_VERSION}"
+        )
+    values.pop("trained", None)
+    try:
+        model = PerceptionModel(PerceptionConfig.from_dict(values))
+        model.load_state_dict(load_file(folder / WEIGHTS_FILE))
+    except FileNotFoundError as error:
+        raise CheckpointError(f"{folder / WEIGHTS_FILE} is missing") from error
+    except (TypeError, ValueError, KeyError, RuntimeError, SafetensorError) as error:
+        raise CheckpointError(f"{folder} holds an invalid perception model: {error}") from error
+    return model.eval()

@@ -1,0 +1,163 @@
+"""The learned perception stage: its geometry, its fit, its checkpoint, and policies that read
+only the camera through it."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from evaluation.evaluate import EvaluateConfig, evaluate
+from evaluation.perception_eval import PerceptionEvalConfig, evaluate_perception, match
+from pipeline.agent import PolicyAgent
+from pipeline.perception import (
+    PerceptionStageConfig,
+    drive_frames,
+    perception_config,
+    train_perception,
+)
+from pipeline.protocol import policy_options
+from policies.checkpoint import CheckpointError, save_pretrained
+from policies.config import PolicyConfig
+from policies.networks import make_actor
+from policies.perception import decode, load_perception, targets
+from scenarios import ENV_IDS
+
+
+@pytest.fixture(scope="module")
+def overtake_perception(tmp_path_factory):
+    """A perception model fitted for real on a few driven overtaking episodes."""
+    out = tmp_path_factory.mktemp("perception") / "overtake"
+    torch.manual_seed(0)
+    summary = train_perception(
+        PerceptionStageConfig(
+            scenario="overtake", out=str(out), episodes=4, steps=300, threads=1, progress=False
+        )
+    )
+    return out, summary
+
+
+@pytest.mark.parametrize("scenario", ["overtake", "left_turn"])
+def test_targets_decode_back_to_the_exact_rows(scenario):
+    """Perfect heads give back the simulator's rows: the pixel geometry of targets and decode
+    agree, road users half out of the frame included."""
+    frames = drive_frames(scenario, [7], [1.0], [False], [0.0], progress=False)
+    config = perception_config(scenario)
+    objects, velocity = frames.objects[::5], frames.ego_velocity[::5]
+    target = targets(objects, velocity, config)
+    heatmap = np.full(target["heatmap"].shape, -10.0, np.float32)
+    regression = np.zeros((len(objects), 4, *config.grid), np.float32)
+    for (i, row, col), kind, offset, v in zip(
+        target["index"], target["kind"], target["offset"], target["velocity"], strict=True
+    ):
+        heatmap[i, kind, row, col] = 10.0
+        regression[i, :2, row, col] = offset
+        regression[i, 2:, row, col] = v
+    found = decode(
+        torch.from_numpy(heatmap),
+        torch.from_numpy(regression),
+        torch.from_numpy(velocity / config.velocity_scale),
+        config,
+    ).numpy()
+    shown = objects[:, :, 4] >= 0
+    assert shown.sum() > 10
+    for truth, rows in zip(objects, found, strict=True):
+        t = truth[truth[:, 4] >= 0]
+        f = rows[rows[:, 4] >= 0]
+        # road users whose centres share a cell are one peak: each detection is one of them
+        assert len(f) <= len(t)
+        pairs = match(t * 40.0, f * 40.0, 0.01)
+        assert len(pairs) == len(f)
+        for i, j, _ in pairs:
+            np.testing.assert_allclose(f[j, 2:], t[i, 2:], atol=1e-4)
+
+
+def test_the_fit_learns_and_the_checkpoint_round_trips(overtake_perception, tmp_path):
+    out, summary = overtake_perception
+    curve = json.loads((out / "perception_train.json").read_text())["curve"]
+    assert summary["frames"] > 100
+    assert curve[-1]["heatmap"] < 0.5 * curve[0]["heatmap"]
+    model = load_perception(out)
+    frames = drive_frames("overtake", [123], [0.8], [False], [0.0], progress=False)
+    states, speed = torch.from_numpy(frames.states[:8]), torch.from_numpy(frames.speed[:8])
+    again = load_perception(out)
+    assert torch.equal(model.detect(states, speed), again.detect(states, speed))
+    (tmp_path / "config.json").write_text('{"format": "pta-rlhg-policy"}')
+    with pytest.raises(CheckpointError, match="not a perception checkpoint"):
+        load_perception(tmp_path)
+
+
+def test_perception_eval_writes_metrics_and_a_picture(overtake_perception, tmp_path):
+    out, _ = overtake_perception
+    result = evaluate_perception(
+        PerceptionEvalConfig(
+            checkpoint=str(out), episodes=1, out=str(tmp_path), threads=1, progress=False
+        )
+    )
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["kinds"]["car"]["road_users"] > 0
+    assert 0.0 <= saved["kinds"]["car"]["recall"] <= 1.0
+    assert (tmp_path / "detections.png").stat().st_size > 1000
+    assert result["protocol"]["name"] == "test"
+
+
+def test_a_learned_perception_agent_never_reads_the_object_list(overtake_perception):
+    """On the real simulator, the object list replaced by garbage leaves a learned-perception
+    agent's actions unchanged; the exact-perception agent (the control) changes."""
+    out, _ = overtake_perception
+    perception = load_perception(out)
+    torch.manual_seed(1)
+    config = PolicyConfig(
+        scenario="overtake", kind="objects", **policy_options("objects", "overtake")
+    )
+    actor = make_actor(config).eval()
+    env = gym.make(ENV_IDS["overtake"], density=1.0)
+    rng = np.random.default_rng(0)
+    learned, learned_garbage = (
+        PolicyAgent(actor, perception=perception),
+        PolicyAgent(actor, perception=perception),
+    )
+    exact, exact_garbage = PolicyAgent(actor), PolicyAgent(actor)
+    observation, _ = env.reset(seed=11)
+    differs = 0
+    for _ in range(15):
+        garbage = dict(
+            observation, objects=rng.normal(0, 1, observation["objects"].shape).astype(np.float32)
+        )
+        a, b = learned(observation), learned_garbage(garbage)
+        np.testing.assert_array_equal(a, b)
+        differs += not np.array_equal(exact(observation), exact_garbage(garbage))
+        observation, *_ = env.step(a)
+    assert differs > 0
+    env.close()
+
+
+def test_evaluate_records_the_learned_perception(overtake_perception, tmp_path):
+    out, _ = overtake_perception
+    config = PolicyConfig(
+        scenario="overtake", kind="objects", **policy_options("objects", "overtake")
+    )
+    checkpoint = save_pretrained(make_actor(config), tmp_path / "policy")
+    result = evaluate(
+        EvaluateConfig(
+            checkpoint=str(checkpoint),
+            episodes=1,
+            seeds=1,
+            out=str(tmp_path / "eval"),
+            perception="learned",
+            perception_model=str(out),
+        )
+    )
+    assert result["protocol"]["perception"] == "learned"
+    assert result["protocol"]["perception_model"] == str(out)
+    with pytest.raises(ValueError, match="perception must be exact or learned"):
+        evaluate(
+            EvaluateConfig(
+                checkpoint=str(checkpoint),
+                episodes=1,
+                seeds=1,
+                out=str(tmp_path / "e2"),
+                perception="oracle",
+            )
+        )
