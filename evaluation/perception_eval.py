@@ -4,9 +4,12 @@ The scripted expert drives test-protocol episodes (the test's reset seeds, densi
 spot, none of them seen in training); on every frame the model's detections are matched to the
 simulator's exact rows of the same kind, nearest pairs first, within ``match_radius`` metres.
 Per kind: precision (matched detections / detections), recall (matched road users / road users
-the frame shows), median position error [m] and median velocity error [m/s] of the matched pairs.
-Writes ``metrics.json`` and ``detections.png`` (frames with the exact rows as green rings and the
-detections as red crosses).
+the frame shows apart: of pedestrians closer than 0.5 m, one blob in the frame, one counts; the
+recall of every row is reported beside it), median position error [m] and median velocity error
+[m/s] of the matched pairs. Velocities are those the policies get: tracked over each episode
+(``policies.perception.Tracker``); the error of one frame pair's velocity is reported beside
+them. Writes ``metrics.json`` and ``detections.png`` (frames with the exact rows as green rings
+and the detections as red crosses).
 
     python -m evaluation.perception_eval --checkpoint=outputs/left_turn/perception
 """
@@ -25,7 +28,7 @@ import torch
 from pipeline.cli import one_line_errors
 from pipeline.perception import Frames, drive_frames
 from pipeline.protocol import TEST_BLIND_SPOT, evaluation_densities, evaluation_seeds
-from policies.perception import KINDS, PerceptionModel, load_perception
+from policies.perception import KINDS, PerceptionModel, Tracker, decode, load_perception
 
 
 @dataclass
@@ -50,14 +53,27 @@ class PerceptionEvalConfig:
     """Show a progress bar."""
 
 
-def detect_all(model: PerceptionModel, frames: Frames, batch: int = 256) -> np.ndarray:
-    """The model's rows for every sample, ``(N, rows, 5)``."""
-    out = []
-    for start in range(0, len(frames), batch):
-        states = torch.from_numpy(frames.states[start : start + batch])
-        speed = torch.from_numpy(frames.speed[start : start + batch])
-        out.append(model.detect(states, speed).numpy())
-    return np.concatenate(out) if out else np.zeros((0, model.config.rows, 5), np.float32)
+def detect_all(model: PerceptionModel, frames: Frames, batch: int = 256) -> tuple:
+    """The model's rows for every sample, ``(N, rows, 5)``, one frame pair each, and the same
+    rows with the velocities a :class:`Tracker` gives over each episode."""
+    out, ego = [], []
+    with torch.inference_mode():
+        for start in range(0, len(frames), batch):
+            states = torch.from_numpy(frames.states[start : start + batch])
+            speed = torch.from_numpy(frames.speed[start : start + batch])
+            heatmap, regression, ego_velocity = model(states, speed)
+            out.append(decode(heatmap, regression, ego_velocity, model.config).numpy())
+            ego.append(ego_velocity.numpy() * model.config.velocity_scale)
+    if not out:
+        empty = np.zeros((0, model.config.rows, 5), np.float32)
+        return empty, empty
+    rows, ego_velocity = np.concatenate(out), np.concatenate(ego)
+    tracker, tracked = Tracker(model.config), np.empty_like(rows)
+    for i in range(len(rows)):
+        if i == 0 or frames.episode[i] != frames.episode[i - 1]:
+            tracker.reset()
+        tracked[i] = tracker(rows[i], ego_velocity[i])
+    return rows, tracked
 
 
 def match(truth: np.ndarray, found: np.ndarray, radius: float) -> list[tuple[int, int, float]]:
@@ -78,6 +94,21 @@ def match(truth: np.ndarray, found: np.ndarray, radius: float) -> list[tuple[int
     return pairs
 
 
+COINCIDENT_M = 0.5
+"""Road users of a kind whose centres lie closer than this [m] are one blob in the frame (two
+pedestrians walking side by side are 1-2 pixels apart): the frame shows one of them."""
+
+
+def shown_apart(rows: np.ndarray) -> np.ndarray:
+    """The rows a frame can show as separate road users: of each group closer than
+    ``COINCIDENT_M``, the first (nearest to the ego); positions in metres."""
+    kept: list[int] = []
+    for i in range(len(rows)):
+        if all(np.linalg.norm(rows[i, :2] - rows[j, :2]) >= COINCIDENT_M for j in kept):
+            kept.append(i)
+    return rows[kept]
+
+
 def perception_metrics(
     truth: np.ndarray,
     found: np.ndarray,
@@ -85,10 +116,11 @@ def perception_metrics(
     velocity_scale: float,
     radius: float,
 ) -> dict:
-    """Per kind: counts, precision, recall, median position and velocity errors."""
+    """Per kind: counts, precision, recall (of the road users the frame shows apart,
+    :func:`shown_apart`; ``recall_all`` of every row), median position and velocity errors."""
     result = {}
     for k, name in enumerate(KINDS):
-        n_truth = n_found = n_matched = 0
+        n_truth = n_found = n_matched = n_rows = n_rows_matched = 0
         position_errors, velocity_errors = [], []
         for t_rows, f_rows in zip(truth, found, strict=True):
             t = t_rows[t_rows[:, 4] == k].copy()
@@ -97,6 +129,9 @@ def perception_metrics(
             f[:, :2] *= position_scale
             t[:, 2:4] *= velocity_scale
             f[:, 2:4] *= velocity_scale
+            n_rows += len(t)
+            n_rows_matched += len(match(t, f, radius))
+            t = shown_apart(t)
             pairs = match(t, f, radius)
             n_truth, n_found, n_matched = n_truth + len(t), n_found + len(f), n_matched + len(pairs)
             for i, j, d in pairs:
@@ -107,6 +142,8 @@ def perception_metrics(
             "detections": n_found,
             "precision": n_matched / n_found if n_found else None,
             "recall": n_matched / n_truth if n_truth else None,
+            "rows": n_rows,
+            "recall_all": n_rows_matched / n_rows if n_rows else None,
             "median_position_error_m": float(np.median(position_errors))
             if position_errors
             else None,
@@ -165,7 +202,7 @@ def evaluate_perception(config: PerceptionEvalConfig) -> dict:
         progress=config.progress,
         desc=f"{scenario} test frames",
     )
-    found = detect_all(model, frames)
+    single, found = detect_all(model, frames)
     out = Path(config.out or Path(config.checkpoint) / "eval")
     out.mkdir(parents=True, exist_ok=True)
     result = {
@@ -179,6 +216,16 @@ def evaluate_perception(config: PerceptionEvalConfig) -> dict:
             "match_radius_m": config.match_radius,
         },
         "frames": len(frames),
+        "single_pair_velocity": {
+            name: kind["median_velocity_error_mps"]
+            for name, kind in perception_metrics(
+                frames.objects,
+                single,
+                model.config.position_scale,
+                model.config.velocity_scale,
+                config.match_radius,
+            ).items()
+        },
         "kinds": perception_metrics(
             frames.objects,
             found,
@@ -201,9 +248,11 @@ def format_metrics(result: dict) -> str:
 
         lines.append(
             f"  {name:<10} {m['road_users']:>6} shown, precision {show(m['precision'], '.3f')}, "
-            f"recall {show(m['recall'], '.3f')}, median position error "
+            f"recall {show(m['recall'], '.3f')} (all rows {show(m['recall_all'], '.3f')}), "
+            f"median position error "
             f"{show(m['median_position_error_m'], '.2f')} m, velocity "
-            f"{show(m['median_velocity_error_mps'], '.2f')} m/s"
+            f"{show(m['median_velocity_error_mps'], '.2f')} m/s tracked "
+            f"({show(result['single_pair_velocity'][name], '.2f')} from one frame pair)"
         )
     return "\n".join(lines)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from policies.perception import Tracker
 from scenarios.base import STATE_FIELDS
 from scenarios.state import FrameStacker, object_state
 
@@ -17,7 +18,8 @@ class PolicyAgent:
     ``noise_std`` adds Gaussian exploration noise (clipped to [-1, 1]); ``rng`` makes it
     reproducible. With ``perception`` (a ``policies.perception.PerceptionModel``), an
     object-level actor's road-user rows come from that model applied to the camera's two frames
-    and the ego's odometer speed: ``observation["objects"]`` is never read."""
+    and the ego's odometer speed, their velocities tracked over the episode
+    (``policies.perception.Tracker``): ``observation["objects"]`` is never read."""
 
     def __init__(
         self,
@@ -34,6 +36,7 @@ class PolicyAgent:
         config = getattr(actor, "config", None)  # a bare module reads frames
         self.reads_objects = getattr(config, "observation", "frames") == "objects"
         self.perception = perception.eval() if perception is not None else None
+        self.tracker = Tracker(perception.config) if perception is not None else None
         if perception is not None and not self.reads_objects:
             raise ValueError("a perception model serves an object-level actor, not a frames actor")
         self.last_state: np.ndarray | None = None
@@ -41,13 +44,16 @@ class PolicyAgent:
 
     def reset(self) -> None:
         self.frames = FrameStacker()
+        if self.tracker is not None:
+            self.tracker.reset()
 
     @torch.inference_mode()
     def __call__(self, observation: dict) -> np.ndarray:
         if self.perception is not None:
             frames = self.frames(observation["image"])
             speed = float(observation["state"][STATE_FIELDS.index("speed")])
-            self.last_objects = self.perception.detect_numpy(frames, speed)
+            rows, ego_velocity = self.perception.detect_numpy(frames, speed)
+            self.last_objects = self.tracker(rows, ego_velocity)
             self.last_state = object_state(self.last_objects, observation["state"])
         elif self.reads_objects:
             self.last_state = object_state(observation["objects"], observation["state"])

@@ -64,8 +64,6 @@ class PerceptionStageConfig:
     """Adam learning rate (cosine-decayed to zero over ``steps``)."""
     channels: int = 32
     """Feature channels of the detector (``PerceptionConfig.channels``)."""
-    stride: int = 4
-    """Pixels per heatmap cell side (``PerceptionConfig.stride``)."""
     threads: int = 2
     """torch CPU threads."""
     progress: bool = True
@@ -75,13 +73,15 @@ class PerceptionStageConfig:
 @dataclass
 class Frames:
     """Samples of one driven set: ``states`` (N, 2, H, W) uint8 policy states, ``objects`` (N,
-    rows, 5), ``speed`` (N,) [m/s], ``ego_velocity`` (N, 2) [m/s], ``blind_spot`` (N,) bool."""
+    rows, 5), ``speed`` (N,) [m/s], ``ego_velocity`` (N, 2) [m/s], ``blind_spot`` (N,) bool,
+    ``episode`` (N,) the index of the episode each step belongs to (steps in order)."""
 
     states: np.ndarray
     objects: np.ndarray
     speed: np.ndarray
     ego_velocity: np.ndarray
     blind_spot: np.ndarray
+    episode: np.ndarray
 
     def __len__(self) -> int:
         return len(self.states)
@@ -113,11 +113,13 @@ def drive_frames(
 ) -> Frames:
     """Drive one expert episode per seed (its density, blind spot and command noise) and keep
     every step's policy state, exact object rows, speed and world velocity."""
-    states, objects, speeds, velocities, hidden = [], [], [], [], []
+    states, objects, speeds, velocities, hidden, index = [], [], [], [], [], []
     envs: dict = {}
     expert = make_expert(scenario)
     episodes = list(zip(seeds, densities, blind_spots, noise, strict=True))
-    for seed, density, blind_spot, std in tqdm(episodes, desc=desc, disable=not progress):
+    for k, (seed, density, blind_spot, std) in enumerate(
+        tqdm(episodes, desc=desc, disable=not progress)
+    ):
         key = (round(float(density), 6), blind_spot)
         if key not in envs:
             envs[key] = gym.make(ENV_IDS[scenario], density=key[0], blind_spot=blind_spot)
@@ -135,6 +137,7 @@ def drive_frames(
             speeds.append(observation["state"][0])
             velocities.append(np.asarray(vehicle.velocity, np.float32))
             hidden.append(bool(blind_spot))
+            index.append(k)
             previous = image
             action = np.asarray(expert(env), np.float32)
             if std > 0:
@@ -149,6 +152,7 @@ def drive_frames(
         np.asarray(speeds, np.float32),
         np.asarray(velocities, np.float32),
         np.asarray(hidden, bool),
+        np.asarray(index, np.int64),
     )
 
 
@@ -218,7 +222,7 @@ def train_perception(config: PerceptionStageConfig) -> dict:
     frames = training_frames(config)
     driven = time.perf_counter() - start
     model = PerceptionModel(
-        perception_config(config.scenario, channels=config.channels, stride=config.stride)
+        perception_config(config.scenario, channels=config.channels)
     )
     curve = fit(model, frames, config)
     model.eval()

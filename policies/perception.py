@@ -6,9 +6,12 @@ gives that list exactly; this model estimates it from the pixels alone, so that 
 from the camera. It is a CenterNet-style detector (Zhou et al. 2019, "Objects as Points") sized
 for a CPU:
 
-- the policy state's two grayscale frames (older first) are folded into
-  ``stride x stride`` cells (no pixel is dropped: each cell's channels hold its pixels), then a
-  1x1 and two 3x3 convolutions run on the cell grid, channels last;
+- the policy state's two grayscale frames (older first) go through two 3x3 stride-2
+  convolutions (edges and their motion between the frames are found at the pixel scale, the
+  same everywhere) and two 3x3 convolutions at 4 pixels per cell, channels last;
+- those features, upsampled to 2 pixels per cell and joined with the first convolution's (a
+  U-Net skip), give the heads their grid: two pedestrians walking 1-2 m apart fall in cells of
+  their own (at 4 pixels they shared one, or suppressed each other's peak);
 - per cell, a heatmap for each kind (car, pedestrian) peaks at the cell holding a road user's
   centre; a regression gives the centre's position inside the cell and the road user's velocity
   relative to the ego's (its motion between the two frames);
@@ -64,8 +67,8 @@ class PerceptionConfig:
     """Pixels per metre."""
     centering: tuple[float, float] = (0.3, 0.5)
     """Where the ego sits in the frame, as fractions of width and height."""
-    stride: int = 4
-    """Pixels per cell side: the heatmap's resolution (4: two stride-2 convolutions)."""
+    stride: int = 2
+    """Pixels per cell side of the heads' grid (2: the first stride-2 convolution's)."""
     channels: int = 32
     """Feature channels of the cell grid."""
     rows: int = 16
@@ -82,17 +85,15 @@ class PerceptionConfig:
     def __post_init__(self) -> None:
         if min(self.width, self.height, self.channels, self.rows) < 1:
             raise ValueError("width, height, channels and rows must be at least 1")
-        if self.stride != 4:
-            raise ValueError(
-                f"cells are 4 pixels (two stride-2 convolutions), got stride {self.stride}"
-            )
+        if self.stride != 2:
+            raise ValueError(f"the heads' cells are 2 pixels, got stride {self.stride}")
         if not 0.0 < self.threshold < 1.0:
             raise ValueError(f"threshold must be in (0, 1), got {self.threshold}")
 
     @property
     def grid(self) -> tuple[int, int]:
         """Cells ``(rows, columns)`` of the heatmap (the frame padded to whole cells)."""
-        return _conv_out(_conv_out(self.height)), _conv_out(_conv_out(self.width))
+        return _conv_out(self.height), _conv_out(self.width)
 
     @property
     def ego_pixel(self) -> tuple[float, float]:
@@ -125,13 +126,8 @@ class PerceptionModel(nn.Module):
         super().__init__()
         self.config = config
         c = config.channels
-        # two stride-2 convolutions on the pixels (edges and their motion between the frames are
-        # found at the pixel scale, the same everywhere), then the cell grid's 3x3 context
-        self.stem = nn.Sequential(
-            nn.Conv2d(2, c // 2, 3, stride=2, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(c // 2, c, 3, stride=2, padding=1),
-        )
+        self.fine = nn.Sequential(nn.Conv2d(2, c // 2, 3, stride=2, padding=1), nn.ReLU())
+        self.coarse = nn.Conv2d(c // 2, c, 3, stride=2, padding=1)
         self.body = nn.Sequential(
             nn.ReLU(),
             nn.Conv2d(c, c, 3, padding=1),
@@ -139,12 +135,13 @@ class PerceptionModel(nn.Module):
             nn.Conv2d(c, c, 3, padding=1),
             nn.ReLU(),
         )
+        self.fuse = nn.Sequential(nn.Conv2d(c + c // 2, c, 1), nn.ReLU())
         self.heads = nn.Conv2d(c, len(KINDS) + 4, 1)
         with torch.no_grad():  # CenterNet's prior: few cells hold a centre
             self.heads.bias[: len(KINDS)].fill_(-4.0)
-        h, w = config.grid
-        ex, ey, s = *config.ego_pixel, config.stride
-        col, row = min(int(ex // s), w - 1), min(int(ey // s), h - 1)
+        h, w = _conv_out(config.grid[0]), _conv_out(config.grid[1])  # the coarse grid
+        ex, ey = config.ego_pixel
+        col, row = min(int(ex // 4), w - 1), min(int(ey // 4), h - 1)
         self.ego_cells = (slice(max(row - 1, 0), row + 2), slice(max(col - 1, 0), col + 2))
         ego_inputs = (
             c
@@ -158,9 +155,12 @@ class PerceptionModel(nn.Module):
         self, frames: torch.Tensor, speed: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         pixels = frames.float().mul_(1.0 / 255.0).contiguous(memory_format=torch.channels_last)
-        features = self.body(self.stem(pixels))
-        out = self.heads(features)
-        ego = features[:, :, self.ego_cells[0], self.ego_cells[1]].flatten(1)
+        fine = self.fine(pixels)
+        coarse = self.body(self.coarse(fine))
+        h, w = fine.shape[-2:]
+        up = F.interpolate(coarse, scale_factor=2.0, mode="nearest")[:, :, :h, :w]
+        out = self.heads(self.fuse(torch.cat([up, fine], dim=1)))
+        ego = coarse[:, :, self.ego_cells[0], self.ego_cells[1]].flatten(1)
         speed = speed.reshape(-1, 1).float() / self.config.velocity_scale
         ego_velocity = self.ego_head(torch.cat([ego, speed], dim=1))
         return out[:, : len(KINDS)], out[:, len(KINDS) :], ego_velocity
@@ -172,10 +172,14 @@ class PerceptionModel(nn.Module):
         heatmap, regression, ego_velocity = self(frames, speed)
         return decode(heatmap, regression, ego_velocity, self.config)
 
-    def detect_numpy(self, state: np.ndarray, speed: float) -> np.ndarray:
-        """One policy state (``(2, H, W)`` uint8) and speed [m/s] -> ``(rows, 5)`` float32."""
+    def detect_numpy(self, state: np.ndarray, speed: float) -> tuple[np.ndarray, np.ndarray]:
+        """One policy state (``(2, H, W)`` uint8) and speed [m/s] -> the ``(rows, 5)`` float32
+        rows and the ego's estimated world velocity ``(2,)`` [m/s]."""
         frames = torch.from_numpy(np.ascontiguousarray(state))[None]
-        return self.detect(frames, torch.tensor([speed], dtype=torch.float32))[0].numpy()
+        with torch.inference_mode():
+            heatmap, regression, ego = self(frames, torch.tensor([speed], dtype=torch.float32))
+            rows = decode(heatmap, regression, ego, self.config)[0].numpy()
+        return rows, ego[0].numpy() * self.config.velocity_scale
 
 
 def decode(
@@ -331,3 +335,56 @@ def load_perception(path_or_repo_id: str | os.PathLike) -> PerceptionModel:
     except (TypeError, ValueError, KeyError, RuntimeError, SafetensorError) as error:
         raise CheckpointError(f"{folder} holds an invalid perception model: {error}") from error
     return model.eval()
+
+
+class Tracker:
+    """Velocities smoothed over an episode's frames, as a detector's tracker does.
+
+    Two frames 0.2 s apart at 2 pixels per metre leave a road user's displacement quantised to
+    half a metre, so one frame pair's velocity is a few m/s off. The tracker follows each road
+    user from step to step - the previous detections moved by their velocity and by the ego's
+    own motion, matched to the current ones of the same kind within ``gate`` metres - and
+    blends each step's two measurements (the model's velocity and the position difference) into
+    the track's estimate with weight ``1 - smoothing``. A detection that matches no track starts
+    one with the model's velocity. Works on the rows of :func:`decode`.
+    """
+
+    def __init__(
+        self,
+        config: PerceptionConfig,
+        interval: float = 0.2,
+        gate: float = 2.0,
+        smoothing: float = 0.6,
+    ) -> None:
+        self.config, self.interval, self.gate, self.smoothing = config, interval, gate, smoothing
+        self.previous: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.previous = None
+
+    def __call__(self, rows: np.ndarray, ego_velocity: np.ndarray) -> np.ndarray:
+        """``rows`` (rows, 5) of this step and the ego's world velocity [m/s] -> the rows with
+        tracked velocities."""
+        p, v = self.config.position_scale, self.config.velocity_scale
+        out = rows.copy()
+        shown = out[:, 4] >= 0
+        if self.previous is not None and shown.any():
+            prev = self.previous[self.previous[:, 4] >= 0]
+            # where each previous road user should be now, relative to the ego [m]
+            predicted = prev[:, :2] * p + (prev[:, 2:4] * v - ego_velocity) * self.interval
+            used: set[int] = set()
+            for j in np.flatnonzero(shown):
+                same = np.flatnonzero(prev[:, 4] == out[j, 4])
+                if len(same) == 0:
+                    continue
+                distance = np.linalg.norm(predicted[same] - out[j, :2] * p, axis=1)
+                order = [i for i in same[np.argsort(distance)] if i not in used]
+                if not order or np.linalg.norm(predicted[order[0]] - out[j, :2] * p) > self.gate:
+                    continue
+                i = order[0]
+                used.add(i)
+                moved = (out[j, :2] - prev[i, :2]) * p / self.interval + ego_velocity
+                measured = 0.5 * (moved / v + out[j, 2:4])
+                out[j, 2:4] = self.smoothing * prev[i, 2:4] + (1 - self.smoothing) * measured
+        self.previous = out
+        return out

@@ -21,7 +21,7 @@ from pipeline.protocol import policy_options
 from policies.checkpoint import CheckpointError, save_pretrained
 from policies.config import PolicyConfig
 from policies.networks import make_actor
-from policies.perception import decode, load_perception, targets
+from policies.perception import Tracker, decode, load_perception, targets
 from scenarios import ENV_IDS
 
 
@@ -161,3 +161,23 @@ def test_evaluate_records_the_learned_perception(overtake_perception, tmp_path):
                 perception="oracle",
             )
         )
+
+
+def test_the_tracker_smooths_noisy_velocities_over_an_episode():
+    """Exact positions with velocities 2 m/s off: the tracked velocities are far closer to the
+    truth, and a reset forgets the last episode."""
+    frames = drive_frames("left_turn", [3], [1.0], [False], [0.0], progress=False)
+    config = perception_config("left_turn")
+    tracker, rng = Tracker(config), np.random.default_rng(0)
+    noisy_errors, tracked_errors = [], []
+    for truth, ego in zip(frames.objects, frames.ego_velocity, strict=True):
+        shown = truth[:, 4] >= 0
+        noisy = truth.copy()
+        noisy[shown, 2:4] += rng.normal(0.0, 0.2, (shown.sum(), 2))  # 2 m/s
+        tracked = tracker(noisy, ego)
+        noisy_errors += list(np.linalg.norm(noisy[shown, 2:4] - truth[shown, 2:4], axis=1))
+        tracked_errors += list(np.linalg.norm(tracked[shown, 2:4] - truth[shown, 2:4], axis=1))
+    assert len(noisy_errors) > 100
+    assert np.median(tracked_errors) < 0.5 * np.median(noisy_errors)
+    tracker.reset()
+    assert tracker.previous is None
