@@ -221,9 +221,7 @@ def train_perception(config: PerceptionStageConfig) -> dict:
     start = time.perf_counter()
     frames = training_frames(config)
     driven = time.perf_counter() - start
-    model = PerceptionModel(
-        perception_config(config.scenario, channels=config.channels)
-    )
+    model = PerceptionModel(perception_config(config.scenario, channels=config.channels))
     curve = fit(model, frames, config)
     model.eval()
     summary = {
