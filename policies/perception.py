@@ -17,8 +17,9 @@ for a CPU:
   relative to the ego's (its motion between the two frames);
 - the ego's own velocity (the frames are world-aligned, so the ego's heading turns it) comes from
   the features at the ego's cells and its odometer speed, and is added to every relative velocity;
-- decoding keeps each heatmap's local maxima above ``threshold``, nearest first, in the
-  ``(rows, 5)`` layout of ``observation["objects"]``.
+- decoding keeps each heatmap's local maxima above ``threshold``, merges those of a kind within
+  ``MERGE_RADIUS_M``, and gives the nearest in the ``(rows, 5)`` layout of
+  ``observation["objects"]``; ``Tracker`` then smooths the velocities over an episode.
 
 A road user whose centre lies outside the frame (a car half in view) is assigned the border cell
 nearest its centre, with an offset beyond the cell. Policies know no simulator: the camera's
@@ -53,6 +54,10 @@ FORMAT_VERSION = 1
 
 KINDS = ("car", "pedestrian")
 """The heatmap channels, in the order of the object rows' ``kind`` (0 car, 1 pedestrian)."""
+MERGE_RADIUS_M = (2.0, 0.5)
+"""Per kind, detections closer than this [m] are one road user (the best-scored is kept): a car
+spans several cells whose offsets all point at its centre, and two cars' centres are further apart
+than 2 m; pedestrians closer than 0.5 m are one blob in the frame."""
 
 
 @dataclass
@@ -190,8 +195,8 @@ def decode(
     candidates: int = 64,
 ) -> torch.Tensor:
     """The model's outputs -> object rows ``(B, rows, 5)``: each heatmap's 3x3 local maxima
-    whose score passes ``threshold`` (at most the ``candidates`` best), the ``rows`` nearest to
-    the ego, in one batched pass."""
+    whose score passes ``threshold`` (at most the ``candidates`` best), merged within
+    ``MERGE_RADIUS_M``, the ``rows`` nearest to the ego, in one batched pass."""
     score = torch.sigmoid(heatmap)
     peaks = score * (score == F.max_pool2d(score, 3, stride=1, padding=1))
     b, kinds, h, w = peaks.shape
@@ -206,6 +211,13 @@ def decode(
     vx = values[:, 2] + ego_velocity[:, :1]
     vy = values[:, 3] + ego_velocity[:, 1:]
     kept = best > config.threshold
+    # candidates come best first: drop one that a better one of its kind lies within reach of
+    gap = torch.hypot(dx[:, :, None] - dx[:, None, :], dy[:, :, None] - dy[:, None, :])
+    radius = torch.tensor(MERGE_RADIUS_M)[kind] / config.position_scale
+    better = torch.ones_like(gap, dtype=torch.bool).triu(1).transpose(1, 2)  # [i, j]: j before i
+    same = kind[:, :, None] == kind[:, None, :]
+    covered = better & same & kept[:, None, :] & (gap < radius[:, :, None])
+    kept = kept & ~covered.any(dim=2)
     distance = torch.where(kept, dx**2 + dy**2, torch.full_like(dx, float("inf")))
     order = distance.argsort(dim=1)[:, : config.rows]
     found = torch.stack([dx, dy, vx, vy, kind.to(dx.dtype)], dim=2)

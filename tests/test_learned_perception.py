@@ -181,3 +181,19 @@ def test_the_tracker_smooths_noisy_velocities_over_an_episode():
     assert np.median(tracked_errors) < 0.5 * np.median(noisy_errors)
     tracker.reset()
     assert tracker.previous is None
+
+
+def test_decode_merges_peaks_that_point_at_one_car_but_keeps_pedestrians_apart():
+    config = perception_config("overtake")
+    h, w = config.grid
+    heatmap = torch.full((1, 2, h, w), -10.0)
+    regression = torch.zeros((1, 4, h, w))
+    # two car peaks 4 cells apart whose offsets both point at cell column 12
+    heatmap[0, 0, 5, 10], regression[0, 0, 5, 10] = 9.0, 2.0
+    heatmap[0, 0, 5, 14], regression[0, 0, 5, 14] = 8.0, -2.0
+    # two pedestrians 2 cells (about 2 m) apart
+    heatmap[0, 1, 15, 10] = heatmap[0, 1, 15, 12] = 9.0
+    rows = decode(heatmap, regression, torch.zeros((1, 2)), config)[0].numpy()
+    kinds = rows[rows[:, 4] >= 0, 4]
+    assert (kinds == 0).sum() == 1
+    assert (kinds == 1).sum() == 2
