@@ -79,7 +79,7 @@ class EvaluateConfig:
     gains nothing from a second, and two tests side by side on two threads each oversubscribe a
     2-core machine, 8 s per left-turn episode instead of 0.6 s, measured 2026-12-22)."""
     perception: str = "exact"
-    """Where an object-level policy's road-user rows come from: exact (the simulator's list, the
+    """Where an object-level policy's road-user rows come from - exact (the simulator's list, the
     upper reference) or learned (``perception_model`` on the camera's frames)."""
     perception_model: str | None = None
     """The perception checkpoint for ``--perception=learned`` (folder or Hub id; default - the

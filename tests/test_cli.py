@@ -18,6 +18,8 @@ CONFIGS = [
     ("evaluation.learner_bench", "LearnerBenchConfig"),
     ("evaluation.intervention_probe", "ProbeConfig"),
     ("evaluation.perception_bound", "PerceptionBoundConfig"),
+    ("pipeline.perception", "PerceptionStageConfig"),
+    ("evaluation.perception_eval", "PerceptionEvalConfig"),
     ("lab.learnability", "LearnabilityConfig"),
     ("evaluation.visualize", "VisualizeConfig"),
     ("scenarios.drive", "DriveConfig"),
