@@ -186,9 +186,9 @@ def draw(
 def evaluate_perception(config: PerceptionEvalConfig) -> dict:
     torch.set_num_threads(config.threads)
     model = load_perception(config.checkpoint)
-    scenario = json.loads((Path(config.checkpoint) / "config.json").read_text())["trained"][
-        "scenario"
-    ]
+    scenario = model.trained.get("scenario")
+    if scenario is None:
+        raise ValueError(f"{config.checkpoint} does not say which scenario it was trained on")
     seeds = evaluation_seeds(config.seed, config.episodes, protocol="test")
     densities = evaluation_densities(
         config.seed, config.episodes, config.density_low, config.density_high, protocol="test"

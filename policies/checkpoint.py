@@ -101,7 +101,10 @@ def resolve(path_or_repo_id: str | os.PathLike) -> Path:
         raise CheckpointError(f"could not fetch {text!r} from the Hub: {error}") from error
 
 
-def read_config(folder: Path) -> PolicyConfig:
+def read_marked_config(folder: Path, fmt: str, version: int, what: str) -> dict:
+    """``folder/config.json`` as a dict without its ``format`` / ``format_version`` markers,
+    which must be ``fmt`` and ``version``; a missing, unreadable or foreign file raises
+    :class:`CheckpointError` naming it (``what``: what the folder should hold)."""
     path = folder / CONFIG_FILE
     try:
         values = json.loads(path.read_text())
@@ -109,13 +112,17 @@ def read_config(folder: Path) -> PolicyConfig:
         raise CheckpointError(f"{path} is missing") from error
     except (OSError, ValueError) as error:
         raise CheckpointError(f"{path} is not readable JSON: {error}") from error
-    if not isinstance(values, dict) or values.pop("format", None) != FORMAT:
-        raise CheckpointError(f"{path} is not a {FORMAT} config (format marker missing)")
-    version = values.pop("format_version", None)
-    if version != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{path} has format_version {version}; this code reads {FORMAT_VERSION}"
-        )
+    if not isinstance(values, dict) or values.pop("format", None) != fmt:
+        raise CheckpointError(f"{path} is not a {what} (format marker {fmt!r} missing)")
+    found = values.pop("format_version", None)
+    if found != version:
+        raise CheckpointError(f"{path} has format_version {found}; this code reads {version}")
+    return values
+
+
+def read_config(folder: Path) -> PolicyConfig:
+    path = folder / CONFIG_FILE
+    values = read_marked_config(folder, FORMAT, FORMAT_VERSION, f"{FORMAT} config")
     try:
         return PolicyConfig.from_dict(values)
     except (TypeError, ValueError) as error:

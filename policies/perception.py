@@ -44,6 +44,7 @@ from policies.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
     CheckpointError,
+    read_marked_config,
     resolve,
     write_atomically,
 )
@@ -322,23 +323,12 @@ def save_perception(
 
 
 def load_perception(path_or_repo_id: str | os.PathLike) -> PerceptionModel:
-    """The perception model saved at a folder or Hub repo id, in eval mode; a missing, foreign
-    or corrupt checkpoint raises :class:`CheckpointError` naming the path."""
+    """The perception model saved at a folder or Hub repo id, in eval mode, with ``trained``
+    (what it was trained on); a missing, foreign or corrupt checkpoint raises
+    :class:`CheckpointError` naming the path."""
     folder = resolve(path_or_repo_id)
-    path = folder / CONFIG_FILE
-    try:
-        values = json.loads(path.read_text())
-    except FileNotFoundError as error:
-        raise CheckpointError(f"{path} is missing") from error
-    except (OSError, ValueError) as error:
-        raise CheckpointError(f"{path} is not readable JSON: {error}") from error
-    if not isinstance(values, dict) or values.pop("format", None) != FORMAT:
-        raise CheckpointError(f"{path} is not a perception checkpoint (format {FORMAT!r} missing)")
-    if values.pop("format_version", None) != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{path} has another format_version; this code reads {FORMAT_VERSION}"
-        )
-    values.pop("trained", None)
+    values = read_marked_config(folder, FORMAT, FORMAT_VERSION, "perception checkpoint")
+    trained = values.pop("trained", {})
     try:
         model = PerceptionModel(PerceptionConfig.from_dict(values))
         model.load_state_dict(load_file(folder / WEIGHTS_FILE))
@@ -346,6 +336,7 @@ def load_perception(path_or_repo_id: str | os.PathLike) -> PerceptionModel:
         raise CheckpointError(f"{folder / WEIGHTS_FILE} is missing") from error
     except (TypeError, ValueError, KeyError, RuntimeError, SafetensorError) as error:
         raise CheckpointError(f"{folder} holds an invalid perception model: {error}") from error
+    model.trained = trained  # what save_perception's ``extra`` recorded (its scenario, frames)
     return model.eval()
 
 
