@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from pipeline.cli import one_line_errors
+from pipeline.perception import learned_perception
 from pipeline.policy_eval import evaluate_policy, metrics
 from pipeline.protocol import (
     TEST_BLIND_SPOT,
@@ -42,7 +43,6 @@ from pipeline.protocol import (
 )
 from policies.checkpoint import load_policy, weights_digest
 from policies.device import resolve_device
-from policies.perception import load_perception
 
 
 @dataclass
@@ -97,9 +97,9 @@ PROTOCOL_FIELDS = (
     "density_high",
     "blind_spot",
     "perception",
-    "perception_model",
 )
-"""The settings two tests must share to have the same episodes (with the scenario and weights)."""
+"""The settings two tests must share to have the same episodes (with the scenario, the weights
+and the perception model's weights)."""
 FIELD_DEFAULTS = {"perception": "exact"}
 """What a test written before a field existed ran with."""
 
@@ -140,7 +140,8 @@ def evaluate_on_threads(config: EvaluateConfig) -> dict:
     scenario = actor.config.scenario
     perception = perception_for(config, actor)
     digest = weights_digest(actor)
-    earlier = same_test(config, scenario, digest)
+    seen_by = weights_digest(perception) if perception is not None else None
+    earlier = same_test(config, scenario, digest, seen_by)
     if earlier is not None:
         return copy_test(config, earlier)
     recorder = None
@@ -186,6 +187,7 @@ def evaluate_on_threads(config: EvaluateConfig) -> dict:
         "policy": actor.config.kind,
         "guidance": "none",
         "weights_digest": digest,
+        "perception_digest": seen_by,
         "protocol": asdict(config),
         "pooled": metrics(rows),
         "across_seeds": across,
@@ -199,28 +201,26 @@ def evaluate_on_threads(config: EvaluateConfig) -> dict:
 def perception_for(config: EvaluateConfig, actor) -> torch.nn.Module | None:
     """The perception model ``--perception`` asks for (None - the exact object list), its
     folder recorded in ``config.perception_model``."""
-    if config.perception == "exact":
-        if config.perception_model is not None:
-            raise ValueError("--perception_model needs --perception=learned")
-        return None
-    if config.perception != "learned":
-        raise ValueError(f"--perception must be exact or learned, got {config.perception!r}")
-    if actor.config.observation != "objects":
-        raise ValueError("--perception=learned serves object-level policies; this one reads frames")
-    if config.perception_model is None:
-        config.perception_model = str(Path(checkpoint_folder(config.checkpoint)) / "perception")
-    model = load_perception(config.perception_model)
-    if (model.config.width, model.config.height) != (actor.config.width, actor.config.height):
-        raise ValueError(
-            f"the perception model reads {model.config.width}x{model.config.height} frames, "
-            f"the policy's scenario {actor.config.width}x{actor.config.height}"
-        )
+    if config.perception == "exact" and config.perception_model is not None:
+        raise ValueError("--perception_model needs --perception=learned")
+    model = learned_perception(
+        config.perception,
+        config.perception_model,
+        actor.config.scenario,
+        actor.config.observation,
+        policy=config.checkpoint,
+    )
+    if model is not None:
+        config.perception_model = model.source
     return model
 
 
-def same_test(config: EvaluateConfig, scenario: str, digest: str) -> dict | None:
+def same_test(
+    config: EvaluateConfig, scenario: str, digest: str, perception_digest: str | None = None
+) -> dict | None:
     """The result in ``config.same_as`` if it tested these weights (``digest``) on ``scenario``
-    under this protocol and no videos are asked for; None otherwise."""
+    under this protocol, through the same perception model (``perception_digest``; None -
+    exact), and no videos are asked for; None otherwise."""
     if not config.same_as or config.videos:
         return None
     path = Path(config.same_as) / "metrics.json"
@@ -232,6 +232,7 @@ def same_test(config: EvaluateConfig, scenario: str, digest: str) -> dict | None
         protocol.get(name, FIELD_DEFAULTS.get(name)) == getattr(config, name)
         for name in PROTOCOL_FIELDS
     )
+    same = same and earlier.get("perception_digest") == perception_digest
     if same and earlier.get("scenario") == scenario and earlier.get("weights_digest") == digest:
         return earlier
     return None

@@ -41,11 +41,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 from guides import SurrogateConfig, SurrogateHuman
 from pipeline.agent import PolicyAgent
 from pipeline.cli import one_line_errors
+from pipeline.perception import learned_perception
 from pipeline.protocol import checkpoint_folder, evaluation_seeds
 from pipeline.rollout import run_episode
 from pipeline.run_folder import SNAPSHOTS
 from policies.checkpoint import load_policy, weights_digest
 from policies.device import resolve_device
+from policies.perception import BUNDLED
 from scenarios import ENV_IDS
 
 PROBE_SEED = 90
@@ -76,6 +78,12 @@ class ProbeConfig:
     """Probing a run, take over by the run's own rule (the surrogate of its config.json, such as
     danger only) instead, so that the curve counts what the run's guide did; its labels are left
     out (a probe learns nothing)."""
+    perception: str | None = None
+    """exact or learned - where the agent's road users come from (``evaluate``'s option;
+    default - the run's own, exact for checkpoints)."""
+    perception_model: str | None = None
+    """The perception checkpoint for ``learned`` (default - the run's ``perception/`` folder, or
+    each checkpoint's bundled one)."""
     threads: int = 1
     """torch CPU threads."""
     device: str = "auto"
@@ -112,6 +120,17 @@ def surrogate_rule(config: ProbeConfig) -> SurrogateConfig:
     return replace(rule, label_every_step=False, speed_offsets=[])
 
 
+def perception_mode(config: ProbeConfig) -> tuple[str, str | None]:
+    """The perception the probe drives with and its model, a run's own by default (what it
+    was fine-tuned with, its ``perception/`` folder)."""
+    if not config.run:
+        return config.perception or "exact", config.perception_model
+    settings = json.loads((Path(config.run) / "config.json").read_text())
+    mode = config.perception or settings.get("perception", "exact")
+    kept = Path(config.run) / BUNDLED
+    return mode, config.perception_model or (str(kept) if kept.exists() else None)
+
+
 def probe(config: ProbeConfig) -> list[dict]:
     if config.run:
         points = run_checkpoints(Path(config.run))
@@ -123,6 +142,7 @@ def probe(config: ProbeConfig) -> list[dict]:
     device = resolve_device(config.device)
     seeds = evaluation_seeds(PROBE_SEED, config.episodes, "validation")
     rule = surrogate_rule(config)
+    mode, model = perception_mode(config)
     results = []
     probed: dict[str, dict] = {}
     for episode, path in points:
@@ -136,9 +156,18 @@ def probe(config: ProbeConfig) -> list[dict]:
                  "same_as": same["checkpoint"]}
             )  # fmt: skip
             continue
-        agent = PolicyAgent(actor, noise_std=config.exploration_noise, rng=np.random.default_rng(0))
-        # the surrogate reads the simulator: the camera is drawn only for a policy on frames
-        env = gym.make(ENV_IDS[scenario], density=config.density, frames=not agent.reads_objects)
+        perception = learned_perception(
+            mode, model, scenario, actor.config.observation, policy=path
+        )
+        agent = PolicyAgent(
+            actor,
+            noise_std=config.exploration_noise,
+            rng=np.random.default_rng(0),
+            perception=perception,
+        )
+        # the surrogate reads the simulator: the camera is drawn only for a policy that reads it
+        frames = not agent.reads_objects or perception is not None
+        env = gym.make(ENV_IDS[scenario], density=config.density, frames=frames)
         guide = SurrogateHuman(scenario, rule)
         totals = {"interventions": 0, "intervened_steps": 0, "steps": 0, "success": 0}
         reasons: dict[str, int] = {}
@@ -157,6 +186,7 @@ def probe(config: ProbeConfig) -> list[dict]:
                 "run_episode": episode,
                 "scenario": scenario,
                 "guide": "surrogate (a scripted stand-in, not a person)",
+                "perception": mode,
                 "episodes": config.episodes,
                 "interventions_per_episode": totals["interventions"] / config.episodes,
                 "intervened_fraction": totals["intervened_steps"] / max(totals["steps"], 1),

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from pipeline.cli import one_line_errors
-from pipeline.perception import Frames, drive_frames
+from pipeline.perception import Frames, drive_frames, partly_shown
 from pipeline.protocol import TEST_BLIND_SPOT, evaluation_densities, evaluation_seeds
 from policies.perception import KINDS, PerceptionModel, Tracker, decode, load_perception
 
@@ -115,22 +115,30 @@ def perception_metrics(
     position_scale: float,
     velocity_scale: float,
     radius: float,
+    partly: np.ndarray | None = None,
 ) -> dict:
     """Per kind: counts, precision, recall (of the road users the frame shows apart,
-    :func:`shown_apart`; ``recall_all`` of every row), median position and velocity errors."""
+    :func:`shown_apart`; ``recall_all`` of every row; ``recall_partly`` of the rows ``partly``
+    marks, those the frame shows only in part), median position and velocity errors."""
+    if partly is None:
+        partly = np.zeros(truth.shape[:2], bool)
     result = {}
     for k, name in enumerate(KINDS):
-        n_truth = n_found = n_matched = n_rows = n_rows_matched = 0
+        n_truth = n_found = n_matched = n_rows = n_rows_matched = n_partly = n_partly_matched = 0
         position_errors, velocity_errors = [], []
-        for t_rows, f_rows in zip(truth, found, strict=True):
+        for t_rows, f_rows, p_rows in zip(truth, found, partly, strict=True):
             t = t_rows[t_rows[:, 4] == k].copy()
             f = f_rows[f_rows[:, 4] == k].copy()
+            in_part = p_rows[t_rows[:, 4] == k]
             t[:, :2] *= position_scale
             f[:, :2] *= position_scale
             t[:, 2:4] *= velocity_scale
             f[:, 2:4] *= velocity_scale
             n_rows += len(t)
-            n_rows_matched += len(match(t, f, radius))
+            matched_rows = match(t, f, radius)
+            n_rows_matched += len(matched_rows)
+            n_partly += int(in_part.sum())
+            n_partly_matched += sum(int(in_part[i]) for i, _, _ in matched_rows)
             t = shown_apart(t)
             pairs = match(t, f, radius)
             n_truth, n_found, n_matched = n_truth + len(t), n_found + len(f), n_matched + len(pairs)
@@ -144,6 +152,8 @@ def perception_metrics(
             "recall": n_matched / n_truth if n_truth else None,
             "rows": n_rows,
             "recall_all": n_rows_matched / n_rows if n_rows else None,
+            "partly_shown": n_partly,
+            "recall_partly": n_partly_matched / n_partly if n_partly else None,
             "median_position_error_m": float(np.median(position_errors))
             if position_errors
             else None,
@@ -232,6 +242,7 @@ def evaluate_perception(config: PerceptionEvalConfig) -> dict:
             model.config.position_scale,
             model.config.velocity_scale,
             config.match_radius,
+            partly_shown(frames, scenario),
         ),
     }
     (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -248,7 +259,8 @@ def format_metrics(result: dict) -> str:
 
         lines.append(
             f"  {name:<10} {m['road_users']:>6} shown, precision {show(m['precision'], '.3f')}, "
-            f"recall {show(m['recall'], '.3f')} (all rows {show(m['recall_all'], '.3f')}), "
+            f"recall {show(m['recall'], '.3f')} (all rows {show(m['recall_all'], '.3f')}; "
+            f"{m['partly_shown']} shown in part {show(m['recall_partly'], '.3f')}), "
             f"median position error "
             f"{show(m['median_position_error_m'], '.2f')} m, velocity "
             f"{show(m['median_velocity_error_mps'], '.2f')} m/s tracked "

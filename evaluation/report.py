@@ -203,9 +203,18 @@ def difference_interval(a: list[float], b: list[float]) -> tuple[float, float | 
     return diff, float(t95(dof) * math.sqrt(va + vb))
 
 
+LEARNED = "learned perception"
+"""The suffix of a test condition whose road users came from the perception model
+(``evaluate --perception=learned``): ``road_users, learned perception``."""
+
+
 def blind_spot_of(test: dict) -> str:
-    """The blind-spot mode a test ran under (none, road_users, empty or black)."""
-    return str(test["protocol"].get("blind_spot", "none"))
+    """The condition a test ran under: its blind-spot mode (none, road_users, empty or black),
+    followed by ``, learned perception`` where the policy read the camera through the
+    perception model rather than the simulator's exact list."""
+    mode = str(test["protocol"].get("blind_spot", "none"))
+    learned = test["protocol"].get("perception", "exact") == "learned"
+    return f"{mode}, {LEARNED}" if learned else mode
 
 
 def protocol_of(test: dict) -> str:
@@ -213,8 +222,9 @@ def protocol_of(test: dict) -> str:
     return str(test["protocol"].get("protocol", UNRECORDED_PROTOCOL))
 
 
-def _mode_order(mode: str) -> tuple[bool, str]:
-    return (mode != TEST_BLIND_SPOT, mode)
+def _mode_order(mode: str) -> tuple[bool, bool, str]:
+    """The protocol's blind spot first, then its test with learned perception, then the rest."""
+    return (mode.split(", ")[0] != TEST_BLIND_SPOT, mode != TEST_BLIND_SPOT, mode)
 
 
 def pooled_distance(parts: list[dict]) -> tuple[float, float]:
@@ -434,6 +444,8 @@ def stage_of(trial: str) -> str:
     parts = trial.split("/")
     if parts[-1] == "record":
         return "record"
+    if len(parts) == 2 and parts[-1] == "perception":
+        return "perception"
     if len(parts) == 2 and parts[-1] in ("bc", "tebc"):
         return "behaviour cloning"
     if parts[-1].startswith("test"):
@@ -462,7 +474,7 @@ def cost_markdown(root: Path) -> str | None:
     lines += [""] if lines else []
     lines += ["| stage | scenario | trials | trial time (min) | longest trial (min) |",
               "|---|---|---|---|---|"]  # fmt: skip
-    stages = ("record", "behaviour cloning", "fine-tuning", "test", "probe")
+    stages = ("record", "perception", "behaviour cloning", "fine-tuning", "test", "probe")
     for (stage, scenario), seconds in sorted(
         times.items(), key=lambda item: (stages.index(item[0][0]), item[0][1])
     ):
@@ -807,9 +819,10 @@ def report(config: ReportConfig) -> Path:
         "",
         *table_section(tables, pairs, config.protocol),
     ]
-    if TEST_BLIND_SPOT in tables:
-        lines += [f"### Each policy's test (blind spot: {TEST_BLIND_SPOT})", "",
-                  tests_markdown(runs, TEST_BLIND_SPOT, config.protocol), ""]  # fmt: skip
+    for mode in (TEST_BLIND_SPOT, f"{TEST_BLIND_SPOT}, {LEARNED}"):
+        if mode in tables:
+            lines += [f"### Each policy's test (blind spot: {mode})", "",
+                      tests_markdown(runs, mode, config.protocol), ""]  # fmt: skip
     lines += [
         "The paper's Table II (CARLA, 500 episodes per run, a person as guide), for comparison:",
         "",

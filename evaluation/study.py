@@ -35,6 +35,7 @@ import draccus
 
 from evaluation.report import ReportConfig, report, table_markdown
 from pipeline.cli import one_line_errors
+from pipeline.perception import PERCEPTION_MODES
 from pipeline.protocol import TEST_BLIND_SPOT
 from pipeline.recipes import BASELINES, METHODS, RECIPES, recipe
 from pipeline.writer import journal_dir
@@ -82,12 +83,24 @@ class Profile:
     refits: int | None = None
     """Refits of each run whose recipe refits (the ``dagger`` row on the left turn; None - the
     recipe's; 0 - none)."""
+    perception: str = "exact"
+    """Where the object-level policies' road users come from in training (behaviour cloning,
+    fine-tuning, the probe): exact (the simulator's list) or learned (the study's perception
+    model on the camera's frames)."""
+    tests: tuple[str, ...] = ("exact",)
+    """The perceptions every policy is tested under (the protocol's blind spot): exact, and
+    learned (the perception model, in ``<run>/test-learned/``). Learned in either brings the
+    perception stage (``make perception``), whose model every policy checkpoint bundles."""
 
     def demonstrations(self, scenario: str) -> int:
         return recipe(scenario).demonstrations if self.demos is None else self.demos
 
     def probes(self, scenario: str) -> bool:
         return self.probe_episodes.get(scenario, 0) > 0
+
+    @property
+    def learns_perception(self) -> bool:
+        return "learned" in (self.perception, *self.tests)
 
 
 PROFILES = {
@@ -97,14 +110,15 @@ PROFILES = {
     "demo": Profile(episodes=150, seeds=(0,), test_episodes=50, test_seeds=3,
                     scenarios=("overtake",), methods=("pta-rlhg",), baselines=("tebc",),
                     probe_episodes={"overtake": 120, "left_turn": 20}, bc_threads=2,
-                    finetune_threads={"left_turn": 2}),
+                    finetune_threads={"left_turn": 2}, tests=("exact", "learned")),
 }  # fmt: skip
 """Three budgets over the same recipes. ``paper``: the paper's 500 episodes per run. ``quick``:
 every method and seed on this 2-core machine. Both run every method of ``METHODS`` where its
 scenario's recipe has it: the paper's on both scenarios, the ``dagger`` reference row (beyond
 the paper) on the left turn only. ``demo``: the end-to-end pipeline on Overtake
 (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn), PTA-RLHG and TEBC only, one
-fine-tuning seed, tested on the 150 episodes of three evaluation seeds."""
+fine-tuning seed, tested on the 150 episodes of three evaluation seeds, from the simulator's
+object list and from the camera through the perception stage's model."""
 
 
 @dataclass
@@ -141,6 +155,11 @@ class StudyConfig:
     the recipe's; 0 - none)."""
     extra_blind_spots: list[str] | None = None
     """Blind-spot modes tested besides the protocol's (default: the profile's; ``[]``: none)."""
+    perception: str | None = None
+    """exact or learned - the road users the policies train on (default - the profile's)."""
+    tests: list[str] | None = None
+    """The perceptions every policy is tested under, of exact and learned (default - the
+    profile's)."""
     cpus: int | None = None
     """CPUs of the local Ray (default - all); ignored when RAY_ADDRESS names a cluster."""
     device: str = "auto"
@@ -189,6 +208,8 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
         "extra_blind_spots": config.extra_blind_spots,
         "demos": config.demos,
         "refits": config.refits,
+        "perception": config.perception,
+        "tests": config.tests,
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
@@ -217,6 +238,12 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
         raise ValueError(
             f"unknown blind-spot modes {sorted(unknown)}; choose from {sorted(extra_modes)}"
         )
+    unknown = {profile.perception, *profile.tests} - set(PERCEPTION_MODES)
+    if unknown or not profile.tests:
+        raise ValueError(
+            f"--perception and --tests take {list(PERCEPTION_MODES)}, got "
+            f"{profile.perception!r} and {list(profile.tests)}"
+        )
     unknown = set(profile.baselines) - set(BASELINES)
     if unknown:
         raise ValueError(f"unknown baselines {sorted(unknown)}; choose from {list(BASELINES)}")
@@ -235,6 +262,8 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
         demos = datasets / f"{scenario}-demos"
         record = _record_trial(profile, scenario, root, demos)
         trials.append(record)
+        if profile.learns_perception:
+            trials.append(_perception_trial(scenario, root))
         methods = [m for m in profile.methods if recipe(scenario).offers(m)]
         bc_needed = set(profile.baselines) | {
             METHODS[m].init for m in methods if METHODS[m].pretrained
@@ -283,6 +312,29 @@ def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> T
     )
 
 
+def _perception_trial(scenario: str, root: Path) -> Trial:
+    """The perception stage: drive frames, fit the detector (``make perception``)."""
+    folder = root / scenario / "perception"
+    command = PYTHON + [
+        "pipeline.perception",
+        f"--scenario={scenario}",
+        f"--out={folder}",
+        "--seed=0",
+        "--threads=1",
+    ]
+    return Trial(f"{scenario}/perception", folder, command)
+
+
+def _perception_args(profile: Profile, scenario: str, root: Path) -> tuple[list[str], list[str]]:
+    """A training stage's perception options and the trial they need: the study's model is
+    bundled into every checkpoint, and read where the profile trains on it."""
+    if not profile.learns_perception:
+        return [], []
+    args = [f"--perception={profile.perception}",
+            f"--perception_model={root / scenario / 'perception'}"]  # fmt: skip
+    return args, [f"{scenario}/perception"]
+
+
 def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Trial:
     folder = root / scenario / name
     command = PYTHON + [
@@ -297,8 +349,13 @@ def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Tria
     ]
     if profile.bc_steps is not None:
         command.append(f"--steps={profile.bc_steps}")
+    args, needs = _perception_args(profile, scenario, root)
     return Trial(
-        f"{scenario}/{name}", folder, command, needs=[record_name], cpus=profile.bc_threads
+        f"{scenario}/{name}",
+        folder,
+        command + args,
+        needs=[record_name, *needs],
+        cpus=profile.bc_threads,
     )
 
 
@@ -320,7 +377,9 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
     guidance = recipe(scenario).guidance(method)
     if guidance is not None and guidance.refits and profile.refits is not None:
         command.append(f"--refit.rounds={profile.refits}")
-    needs = [f"{scenario}/record"]
+    args, perception_needs = _perception_args(profile, scenario, root)
+    command += args
+    needs = [f"{scenario}/record", *perception_needs]
     start = METHODS[method].init
     if start is not None:
         command.append(f"--init={root / scenario / start}")
@@ -346,19 +405,21 @@ def _probe_trial(profile: Profile, scenario: str, run: Trial, device: str) -> Tr
 def _test_trials(
     profile: Profile, name: str, folder: Path, device: str, start: tuple[str, Path] | None = None
 ) -> list[Trial]:
-    """The tests of the policy in ``folder``; a run pretrained from a tested baseline (``start``:
-    its trial name and folder) reuses its start's test where its actor never moved
+    """The tests of the policy in ``folder`` (under each of the profile's perceptions, learned
+    with the model bundled in its checkpoint); a run pretrained from a tested baseline
+    (``start``: its trial name and folder) reuses its start's test where its actor never moved
     (``evaluate --same_as``)."""
-    modes = [("test", TEST_BLIND_SPOT)]
-    modes += [(f"test-{m}", m) for m in profile.extra_blind_spots]
+    modes = [("test" if p == "exact" else f"test-{p}", TEST_BLIND_SPOT, p) for p in profile.tests]
+    modes += [(f"test-{m}", m, "exact") for m in profile.extra_blind_spots]
     trials = []
-    for subfolder, mode in modes:
+    for subfolder, mode, perception in modes:
         command = PYTHON + [
             "evaluation.evaluate",
             f"--checkpoint={folder}",
             f"--episodes={profile.test_episodes}",
             f"--seeds={profile.test_seeds}",
             f"--blind_spot={mode}",
+            f"--perception={perception}",
             f"--out={folder / subfolder}",
             f"--device={device}",
         ]

@@ -62,6 +62,7 @@ from pipeline.offline_data import (
     shaped_reward,
     transitions_from_frames,
 )
+from pipeline.perception import learned_perception
 from pipeline.protocol import check_training_seed, checkpoint_folder, policy_options
 from pipeline.recipes import METHODS, Method, actor_kind, finetune_defaults
 from pipeline.refit import LabelStore, RefitConfig, refit
@@ -83,6 +84,7 @@ from policies.config import PolicyConfig
 from policies.cpu import keep_freed_memory
 from policies.device import resolve_device
 from policies.networks import make_actor, make_critic
+from policies.perception import PerceptionModel, bundled_perception
 from policies.td3 import BATCH_KEYS as TD3_BATCH_KEYS
 from policies.td3 import TD3Config, TD3Learner
 from scenarios import ENV_IDS
@@ -111,6 +113,13 @@ class FinetuneConfig:
     show: the Transformer over them for pta methods, their pooled baseline for cnn ones)."""
     init: str | None = None
     """Behaviour-cloned actor (run folder, checkpoint folder or Hub id); pretrained methods only."""
+    perception: str = "exact"
+    """Where the object-level actor's and critic's road users come from, driving and in the
+    replay (the demonstrations' too) - exact (the simulator's list) or learned
+    (``perception_model``'s detections on the camera's frames)."""
+    perception_model: str | None = None
+    """A perception checkpoint (``make perception``; default - the one bundled with ``init``),
+    what ``learned`` detects with; with either mode it is bundled into the run's checkpoints."""
     dataset: str | None = None
     """LeRobot dataset the run's episodes are appended to, created if missing (default - one of
     the run's own, ``datasets/<scenario>-<method>-s<seed>``)."""
@@ -204,6 +213,15 @@ def finetune(config: FinetuneConfig) -> dict:
     keep_freed_memory()  # process-wide: glibc keeps freed batch memory for reuse
     folder = RunFolder(config.out)
     check_destination(config, folder)
+    perception = learned_perception(
+        config.perception, config.perception_model, config.scenario, config.observation, config.init
+    )
+    kept = perception.source if perception is not None else config.perception_model
+    if kept is None and config.init is not None:
+        kept = bundled_perception(checkpoint_folder(config.init))  # carried over from the clone
+    if kept is not None:
+        folder.keep_perception(kept)
+        config = replace(config, perception_model=str(kept))
     learner = build_learner(config, method, device)
     schedule = Schedule.of(config)
     run = Run(
@@ -218,18 +236,23 @@ def finetune(config: FinetuneConfig) -> dict:
     replays_demos = method.demonstrations or config.human_replay
     refits_on_demos = run.labels is not None and method.pretrained
     if replays_demos or refits_on_demos:
-        demos = preloaded_demonstrations(config, method)
+        demos = preloaded_demonstrations(config, method, perception)
         if replays_demos:
             add_to_buffer(run.buffer, demos, None)
         if refits_on_demos:
             run.labels.add(demos)
     if config.resume:
-        resume(run, folder, config, penalty)
+        resume(run, folder, config, penalty, perception)
     folder.write_config(asdict(config))
     timing = Timing()
 
     with Session(config, method, folder.run_id) as session:
-        agent = PolicyAgent(learner.actor, noise_std=learner.config.exploration_noise, rng=run.rng)
+        agent = PolicyAgent(
+            learner.actor,
+            noise_std=learner.config.exploration_noise,
+            rng=run.rng,
+            perception=perception,
+        )
         random_agent = RandomAgent(run.rng)
         start = run.progress.episodes
         bar = tqdm(
@@ -257,7 +280,7 @@ def finetune(config: FinetuneConfig) -> dict:
                     agent=random_agent if scratch else agent,
                     log=session.log,
                 )
-                data = transitions_from_frames(frames, episode, config.observation)
+                data = transitions_from_frames(frames, episode, config.observation, perception)
                 t1 = time.perf_counter()
 
                 # 2. store: the dataset (journaled: a kill keeps it), the replay, the labels
@@ -580,8 +603,11 @@ def make_buffer(config: FinetuneConfig, method: Method, learner: TD3Learner) -> 
     )
 
 
-def preloaded_demonstrations(config: FinetuneConfig, method: Method) -> Transitions:
-    """The demonstrations that rlfd and the pretrained guided methods put into the replay."""
+def preloaded_demonstrations(
+    config: FinetuneConfig, method: Method, perception: PerceptionModel | None = None
+) -> Transitions:
+    """The demonstrations that rlfd and the pretrained guided methods put into the replay (with
+    ``perception``, their road users detected on their frames)."""
     fix = "give --demonstrations=<dataset>" + (
         "" if method.demonstrations else " or --human_replay=false"
     )
@@ -590,12 +616,20 @@ def preloaded_demonstrations(config: FinetuneConfig, method: Method) -> Transiti
             f"{config.method} preloads demonstrations into the replay buffer: {fix}"
         )
     try:
-        return demonstrations(Path(config.demonstrations), config.observation, config.reward)
+        return demonstrations(
+            Path(config.demonstrations), config.observation, config.reward, perception
+        )
     except FileNotFoundError as error:
         raise FileNotFoundError(f"{config.method} preloads {error}; {fix}") from error
 
 
-def resume(run: Run, folder: RunFolder, config: FinetuneConfig, penalty: float | None) -> None:
+def resume(
+    run: Run,
+    folder: RunFolder,
+    config: FinetuneConfig,
+    penalty: float | None,
+    perception: PerceptionModel | None = None,
+) -> None:
     """Continue the run in ``out`` from its last checkpoint (none: from the initial actor). The
     run's episodes in the dataset refill the replay after the demonstrations, as the run added
     them, and the checkpoint's state is restored over those it had seen; the episodes driven
@@ -609,7 +643,11 @@ def resume(run: Run, folder: RunFolder, config: FinetuneConfig, penalty: float |
             f"{dataset} holds none of the episodes of the run in {folder.out} (runs are known "
             "by their folder's path: resume a moved run where it was, or start a new one)"
         )
-    data = load_transitions(dataset, observation=config.observation) if ours else None
+    data = (
+        load_transitions(dataset, observation=config.observation, perception=perception)
+        if ours
+        else None
+    )
     seen = [s for s in ours if s["run_episode"] < checkpointed]
     rebuilt = replay_episodes(run, data, seen, penalty)
     if state is not None:

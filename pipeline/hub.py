@@ -80,19 +80,30 @@ def pull(repo_id: str, root: Path) -> Path:
     return root
 
 
-CHECKPOINT_FILES = ["config.json", "model.safetensors", "README.md"]
-"""What a checkpoint push uploads (the optimizer state in ``training_state.pt`` stays local)."""
+CHECKPOINT_FILES = [
+    "config.json",
+    "model.safetensors",
+    "README.md",
+    "perception/config.json",
+    "perception/model.safetensors",
+]
+"""What a checkpoint push uploads: the policy and the perception model it bundles, if any (the
+optimizer state in ``training_state.pt`` stays local)."""
 
 
 def push_checkpoint(path: Path, repo_id: str, private: bool = False) -> str:
     """Upload a policy checkpoint (a run folder stands for its ``pretrained_model/``)."""
     from policies.checkpoint import CheckpointError, load_policy
+    from policies.perception import bundled_perception, load_perception
 
     folder = Path(path)
     if (folder / "pretrained_model" / "config.json").exists():
         folder = folder / "pretrained_model"
     try:
         actor = load_policy(folder)  # only a checkpoint that loads is shared
+        bundled = bundled_perception(folder)
+        if bundled is not None:
+            load_perception(bundled)
     except CheckpointError as error:
         raise HubError(str(error)) from error
     if get_token() is None:
@@ -103,6 +114,11 @@ def push_checkpoint(path: Path, repo_id: str, private: bool = False) -> str:
         f"A `{config.kind}` driving policy for the `{config.scenario}` scenario, trained with "
         'pta-rlhg. Load it with `policies.checkpoint.load_policy("' + repo_id + '")`.\n'
     )
+    if bundled is not None:
+        card += (
+            "\nIts `perception/` folder holds the perception model it drives with from the "
+            f"camera: `make evaluate CHECKPOINT={repo_id} PERCEPTION=learned`.\n"
+        )
     (folder / "README.md").write_text(card)
     from huggingface_hub import HfApi
 

@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 
 from pipeline.dataset import Frame, episode_columns, pad_speed_labels, total_episodes
 from pipeline.writer import SUMMARIES
+from policies.perception import PerceptionModel, detect_episodes
 from scenarios.base import STATE_FIELDS
 from scenarios.config import RewardConfig
 from scenarios.left_turn import LeftTurnEnv
@@ -151,10 +152,15 @@ def check_object_features(root: Path, features: dict) -> None:
 
 
 def load_transitions(
-    root: Path, repo_id: str | None = None, observation: str = "frames"
+    root: Path,
+    repo_id: str | None = None,
+    observation: str = "frames",
+    perception: PerceptionModel | None = None,
 ) -> Transitions:
     """Every step of a LeRobot dataset recorded by this project, as :class:`Transitions` whose
-    states are of ``observation`` (frames or objects)."""
+    states are of ``observation`` (frames or objects). With ``perception``, the object states'
+    road users are that model's detections on the recorded frames (:func:`learned_views`), not
+    the recorded object list."""
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {list(OBSERVATIONS)}, got {observation!r}")
     root = Path(root)
@@ -179,9 +185,13 @@ def load_transitions(
         """A column that datasets recorded before it existed lack (assemble's default then)."""
         return column(name) if name in dataset.meta.features else None
 
-    if observation == "frames":
+    if perception is not None and observation != "objects":
+        raise ValueError("a perception model gives object states, not frames")
+    if observation == "frames" or perception is not None:
         views = decode_images(dataset.hf_dataset.data.column("observation.image"))[order]
-    else:
+    if perception is not None:
+        views = learned_views(views, column("observation.state"), episode, perception)
+    elif observation == "objects":
         views = object_state(column("observation.objects"), column("observation.state"))
     return assemble(
         views,
@@ -211,12 +221,18 @@ STEP_COLUMNS = (
 
 
 def transitions_from_frames(
-    frames: list[Frame], episode: int, observation: str = "frames"
+    frames: list[Frame],
+    episode: int,
+    observation: str = "frames",
+    perception: PerceptionModel | None = None,
 ) -> Transitions:
     """One episode just driven, as :class:`Transitions` (the same path as a loaded dataset)."""
     columns = episode_columns(frames)
     if observation == "frames":
         views = columns["image"]
+    elif perception is not None:
+        episodes = np.full(len(frames), episode, np.int64)
+        views = learned_views(columns["image"], columns["state"], episodes, perception)
     else:
         views = object_state(columns["objects"], columns["state"])
     return assemble(
@@ -225,6 +241,20 @@ def transitions_from_frames(
         observation,
         **{k: columns[k] for k in STEP_COLUMNS},
     )
+
+
+def learned_views(
+    images: np.ndarray, ego_state: np.ndarray, episode: np.ndarray, perception: PerceptionModel
+) -> np.ndarray:
+    """Object states whose road users ``perception`` detects on the recorded RGB ``images``
+    (each stacked with its predecessor in the episode, as the policy state is), their
+    velocities tracked over each episode: what ``pipeline.agent.PolicyAgent`` gives the actor
+    while driving with the same model. The ego's row stays its odometry."""
+    first = np.concatenate([[True], episode[1:] != episode[:-1]])
+    index = np.arange(len(episode))
+    states = policy_state(images[np.where(first, index, index - 1)], images)
+    speeds = np.asarray(ego_state, np.float32)[:, STATE_FIELDS.index("speed")]
+    return object_state(detect_episodes(perception, states, speeds, episode), ego_state)
 
 
 def assemble(
@@ -327,14 +357,18 @@ def episode_summaries(root: Path) -> list[dict]:
 
 
 def demonstrations(
-    root: Path, observation: str = "frames", reward: RewardConfig | None = None
+    root: Path,
+    observation: str = "frames",
+    reward: RewardConfig | None = None,
+    perception: PerceptionModel | None = None,
 ) -> Transitions:
     """The recorded demonstrations of a dataset: its episodes no fine-tuning run appended.
     With ``reward`` (the constants of the run they are replayed in), a ``ValueError`` unless
-    ``reward`` gives them the rewards they hold (:func:`check_demonstration_rewards`)."""
+    ``reward`` gives them the rewards they hold (:func:`check_demonstration_rewards`); with
+    ``perception``, object states from that model (:func:`load_transitions`)."""
     if reward is not None:
         check_demonstration_rewards(root, reward)
-    data = load_transitions(root, observation=observation)
+    data = load_transitions(root, observation=observation, perception=perception)
     online = [r["index"] for r in episode_summaries(root) if "run" in r]
     return data.select(~np.isin(data.episode_index, online))
 

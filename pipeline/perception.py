@@ -26,10 +26,17 @@ import torch
 from tqdm import tqdm
 
 from pipeline.cli import one_line_errors
-from pipeline.protocol import SCENARIO_CAMERAS, TEST_BLIND_SPOT, check_training_seed
+from pipeline.protocol import (
+    SCENARIO_CAMERAS,
+    TEST_BLIND_SPOT,
+    check_training_seed,
+    checkpoint_folder,
+)
 from policies.perception import (
     PerceptionConfig,
     PerceptionModel,
+    bundled_perception,
+    load_perception,
     perception_loss,
     save_perception,
     targets,
@@ -56,6 +63,10 @@ class PerceptionStageConfig:
     """Highest traffic density of the driven episodes."""
     action_noise: float = 0.3
     """Std of the Gaussian noise on the expert's command, on every other episode."""
+    noise_correlation: float = 0.0
+    """Step-to-step correlation of that noise (an AR(1) process of the same std; 0 - white).
+    Correlated noise makes the ego drift across its lane and into the next, as a policy that
+    errs does, so the frames hold road users beside and behind it at every offset."""
     steps: int = 3000
     """Gradient steps of the fit."""
     batch_size: int = 64
@@ -64,6 +75,11 @@ class PerceptionStageConfig:
     """Adam learning rate (cosine-decayed to zero over ``steps``)."""
     channels: int = 32
     """Feature channels of the detector (``PerceptionConfig.channels``)."""
+    hard_weight: float = 4.0
+    """A frame with a road user it shows only in part (its centre beyond the image's border or
+    inside the blind spot: a car entering the frame or leaving the blind spot) is drawn this many
+    times as often in the fit (1 - uniform). They are few, and a miss there costs the closed loop
+    most (docs/experiments.md)."""
     threads: int = 2
     """torch CPU threads."""
     progress: bool = True
@@ -102,6 +118,53 @@ def perception_config(scenario: str, **options) -> PerceptionConfig:
     )
 
 
+PERCEPTION_MODES = ("exact", "learned")
+"""Where an object-level policy's road users come from: ``exact`` - the simulator's list of what
+the frame shows (the upper reference: a perfect perception stage); ``learned`` - a perception
+model (``make perception``) applied to the camera's frames."""
+
+
+def learned_perception(
+    mode: str,
+    model: str | None,
+    scenario: str,
+    observation: str = "objects",
+    policy: str | None = None,
+) -> PerceptionModel | None:
+    """The perception model a stage drives or trains with: None for ``exact``; for ``learned``,
+    the checkpoint ``model`` (folder or Hub id) or, without one, the one bundled with the policy
+    checkpoint ``policy`` (its ``perception/`` folder, :func:`policies.perception.bundle`).
+    A one-line ``ValueError`` (or ``CheckpointError``) where they do not fit together."""
+    if mode not in PERCEPTION_MODES:
+        raise ValueError(f"--perception must be one of {list(PERCEPTION_MODES)}, got {mode!r}")
+    if mode == "exact":
+        return None
+    if observation != "objects":
+        raise ValueError("--perception=learned serves object-level policies; this one reads frames")
+    if model is None:
+        model = bundled_perception(checkpoint_folder(policy)) if policy is not None else None
+        if model is None:
+            where = f"{policy} has no perception/ folder" if policy else "no policy gives one"
+            raise ValueError(
+                f"--perception=learned needs --perception_model=<make perception's folder> "
+                f"({where})"
+            )
+    perception = load_perception(model)
+    trained_on = perception.trained.get("scenario")
+    if trained_on is not None and trained_on != scenario:
+        raise ValueError(
+            f"the perception model {model} was trained on {trained_on}, not {scenario}"
+        )
+    camera = SCENARIO_CAMERAS[scenario]
+    size = (perception.config.width, perception.config.height)
+    if size != (camera.width, camera.height):
+        raise ValueError(
+            f"the perception model {model} reads {size[0]}x{size[1]} frames, "
+            f"{scenario}'s camera gives {camera.width}x{camera.height}"
+        )
+    return perception
+
+
 def drive_frames(
     scenario: str,
     seeds: list[int],
@@ -110,6 +173,7 @@ def drive_frames(
     noise: list[float],
     progress: bool = True,
     desc: str = "frames",
+    correlation: float = 0.0,
 ) -> Frames:
     """Drive one expert episode per seed (its density, blind spot and command noise) and keep
     every step's policy state, exact object rows, speed and world velocity."""
@@ -128,6 +192,7 @@ def drive_frames(
         observation, _ = env.reset(seed=seed)
         expert.reset()
         previous = to_grayscale(observation["image"])
+        drift = None
         done = False
         while not done:
             image = to_grayscale(observation["image"])
@@ -141,7 +206,13 @@ def drive_frames(
             previous = image
             action = np.asarray(expert(env), np.float32)
             if std > 0:
-                action = np.clip(action + rng.normal(0.0, std, action.shape), -1, 1)
+                fresh = rng.normal(0.0, std, action.shape)
+                drift = (
+                    fresh
+                    if drift is None
+                    else correlation * drift + np.sqrt(1.0 - correlation**2) * fresh
+                )
+                action = np.clip(action + drift, -1, 1)
             observation, _, terminated, truncated, _ = env.step(action.astype(np.float32))
             done = terminated or truncated
     for env in envs.values():
@@ -169,7 +240,27 @@ def training_frames(config: PerceptionStageConfig) -> Frames:
         [config.action_noise if k % 4 >= 2 else 0.0 for k in range(n)],
         progress=config.progress,
         desc=f"{config.scenario} frames",
+        correlation=config.noise_correlation,
     )
+
+
+def partly_shown(frames: Frames, scenario: str) -> np.ndarray:
+    """``(N, rows)`` bool: the road users whose centre the frame does not show - beyond the
+    image's border, or inside the blind-spot region of a frame that had it on. The frame shows
+    only a part of them (a car's front at the border, a sliver beside the blind spot)."""
+    camera, config = SCENARIO_CAMERAS[scenario], perception_config(scenario)
+    ex, ey = config.ego_pixel
+    metres = config.scaling * config.position_scale
+    x = ex + frames.objects[:, :, 0] * metres
+    y = ey + frames.objects[:, :, 1] * metres
+    outside = (x < 0) | (x >= config.width) | (y < 0) | (y >= config.height)
+    x0, y0, x1, y1 = camera.blind_spot
+    inside_blind = (
+        (x >= x0 * config.width) & (x < x1 * config.width)
+        & (y >= y0 * config.height) & (y < y1 * config.height)
+    )  # fmt: skip
+    hidden = inside_blind & frames.blind_spot[:, None]
+    return (outside | hidden) & (frames.objects[:, :, 4] >= 0)
 
 
 def batch_tensors(frames: Frames, rows: np.ndarray, config: PerceptionConfig) -> tuple:
@@ -191,8 +282,10 @@ def fit(model: PerceptionModel, frames: Frames, config: PerceptionStageConfig) -
     curve, running = [], {}
     bar = tqdm(range(config.steps), desc="fit perception", disable=not config.progress)
     model.train()
+    weight = np.where(partly_shown(frames, config.scenario).any(axis=1), config.hard_weight, 1.0)
+    chance = weight / weight.sum()
     for step in bar:
-        rows = generator.integers(0, len(frames), config.batch_size)
+        rows = generator.choice(len(frames), config.batch_size, p=chance)
         states, speed, target, velocity = batch_tensors(frames, rows, model.config)
         loss, terms = perception_loss(model, states, speed, target, velocity)
         optimizer.zero_grad(set_to_none=True)
@@ -215,6 +308,8 @@ def train_perception(config: PerceptionStageConfig) -> dict:
     """Drive, fit, save; returns the summary written to ``<out>/perception_train.json``."""
     if config.steps < 1 or config.batch_size < 1 or config.episodes < 1:
         raise ValueError("steps, batch_size and episodes must be at least 1")
+    if config.hard_weight < 1:
+        raise ValueError(f"--hard_weight must be 1 or more, got {config.hard_weight}")
     out = Path(config.out or f"outputs/{config.scenario}/perception")
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)

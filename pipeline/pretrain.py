@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from pipeline.cli import one_line_errors
 from pipeline.offline_data import Transitions, demonstrations, split_episodes, with_speed_labels
+from pipeline.perception import learned_perception
 from pipeline.policy_eval import evaluate_policy, metrics
 from pipeline.protocol import evaluation_seeds, frame_options, policy_options, scenario_of_task
 from pipeline.recipes import BASELINES, recipe
@@ -34,6 +35,7 @@ from policies.config import KINDS, PolicyConfig
 from policies.cpu import keep_freed_memory
 from policies.device import resolve_device
 from policies.networks import make_actor
+from policies.perception import PerceptionModel, bundle
 
 BC_LR = {"pta": 2e-4, "cnn": 2e-4, "objects": 1e-3, "pooled": 1e-3}
 """Behaviour cloning's default learning rate per actor kind: Table I's BC rate for the paper's
@@ -81,6 +83,14 @@ class PretrainConfig:
     paper: with 20 demonstrations the actor otherwise memorises exact pixel positions."""
     keep_best: bool = True
     """Save the weights of the lowest validation loss seen (early stopping), not the last ones."""
+    perception: str = "exact"
+    """Where the object-level actor's road users come from - exact (the recorded list, the
+    simulator's) or learned (``perception_model``'s detections on the recorded frames, errors
+    and all: what the actor will see driving from the camera)."""
+    perception_model: str | None = None
+    """A perception checkpoint (``make perception``; folder or Hub id) - what ``learned`` detects
+    with; with either mode it is bundled into the checkpoint's ``perception/`` folder, so that
+    ``make evaluate PERCEPTION=learned`` and fine-tuning find it."""
     speed_labels: bool = True
     """Also clone the guide's counterfactual speed labels of the training episodes, each as a
     state of its own (``pipeline.offline_data.with_speed_labels``; the object-level actor, on
@@ -129,7 +139,10 @@ def pretrain(config: PretrainConfig) -> dict:
     torch.set_num_threads(config.threads)
     keep_freed_memory()  # process-wide: glibc keeps freed batch memory for reuse
     observation = PolicyConfig(kind=config.policy).observation
-    transitions, scenario = load_demonstrations(root, observation)
+    perception = learned_perception(
+        config.perception, config.perception_model, dataset_scenario(root), observation
+    )
+    transitions, scenario = load_demonstrations(root, observation, perception)
     train, val = split_episodes(transitions, config.validation_fraction, config.seed)
     frames = len(train)
     if config.speed_labels:
@@ -155,6 +168,8 @@ def pretrain(config: PretrainConfig) -> dict:
         "config": asdict(config),
     }
     save_pretrained(actor, out / CHECKPOINT, training_state=training_state)
+    if config.perception_model is not None:
+        bundle(config.perception_model, out / CHECKPOINT)
     result = {
         "scenario": scenario,
         "policy": config.policy,
@@ -172,11 +187,12 @@ def pretrain(config: PretrainConfig) -> dict:
     }
     if config.eval_episodes > 0:
         seeds = evaluation_seeds(config.seed, config.eval_episodes)
-        rows = evaluate_policy(actor, scenario, seeds)
+        rows = evaluate_policy(actor, scenario, seeds, perception=perception)
         result["evaluation"] = {
             **metrics(rows),
             "density": 1.0,
             "guidance": "none",
+            "perception": config.perception,
             "seeds": [seeds[0], seeds[-1]],
         }
         result["episodes"] = rows
@@ -196,12 +212,15 @@ def dataset_scenario(root: Path) -> str:
     return scenario_of_task(tasks[0])
 
 
-def load_demonstrations(root: Path, observation: str = "frames") -> tuple[Transitions, str]:
+def load_demonstrations(
+    root: Path, observation: str = "frames", perception: PerceptionModel | None = None
+) -> tuple[Transitions, str]:
     """The dataset's demonstrations (not the episodes fine-tuning runs appended) as policy
-    states of ``observation`` (frames or objects), and their scenario, read from the dataset's
-    one task."""
+    states of ``observation`` (frames or objects; with ``perception``, the object states that
+    model detects on the recorded frames), and their scenario, read from the dataset's one
+    task."""
     scenario = dataset_scenario(root)
-    transitions = demonstrations(root, observation)
+    transitions = demonstrations(root, observation, perception=perception)
     if len(transitions) == 0:
         raise ValueError(f"{root} holds no demonstrations, only fine-tuning episodes")
     if observation == "objects":

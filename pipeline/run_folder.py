@@ -35,6 +35,7 @@ from pipeline.rollout import EpisodeSummary
 from pipeline.session import make_training_env
 from pipeline.writer import EpisodeWriter, journal_dir
 from policies.checkpoint import CheckpointError, load_training_state, save_pretrained
+from policies.perception import BUNDLED, bundle
 
 CHECKPOINT = "pretrained_model"
 """Subfolder of a run that holds its last checkpoint."""
@@ -117,13 +118,21 @@ class RunFolder:
     def write_summary(self, summary: dict) -> None:
         (self.out / "run.json").write_text(json.dumps(summary, indent=2) + "\n")
 
+    def keep_perception(self, model: str | Path) -> None:
+        """Keep the perception model ``model`` (folder or Hub id) in the run's ``perception/``;
+        every checkpoint then bundles it (``policies.perception.bundle``)."""
+        bundle(model, self.out)
+
     def save(self, actor: torch.nn.Module, state: TrainingState, snapshot: bool) -> None:
         """Write the checkpoint beside the old one, then swap, so a kill leaves one whole; with
-        ``snapshot`` keep its actor under ``snapshots/`` too."""
+        ``snapshot`` keep its actor under ``snapshots/`` too. The checkpoint bundles the run's
+        perception model, if it keeps one (:meth:`keep_perception`)."""
         out = self.out
         staging, final, old = out / f"{CHECKPOINT}.tmp", out / CHECKPOINT, out / f"{CHECKPOINT}.old"
         shutil.rmtree(staging, ignore_errors=True)
         save_pretrained(actor, staging, training_state=state.to_dict())
+        if (out / BUNDLED / "config.json").exists():  # the perception model the run drives with
+            bundle(out / BUNDLED, staging)
         if final.exists():
             shutil.rmtree(old, ignore_errors=True)
             final.rename(old)

@@ -337,7 +337,34 @@ def load_perception(path_or_repo_id: str | os.PathLike) -> PerceptionModel:
     except (TypeError, ValueError, KeyError, RuntimeError, SafetensorError) as error:
         raise CheckpointError(f"{folder} holds an invalid perception model: {error}") from error
     model.trained = trained  # what save_perception's ``extra`` recorded (its scenario, frames)
+    model.source = str(path_or_repo_id)  # where it was loaded from, for the records
     return model.eval()
+
+
+BUNDLED = "perception"
+"""The subfolder of a policy checkpoint that holds the perception model it drives with."""
+
+
+def bundle(model: str | os.PathLike, policy_folder: str | os.PathLike) -> Path:
+    """Copy the perception checkpoint ``model`` (folder or Hub id) into the policy checkpoint
+    folder's ``perception/``, so that the policy travels (and is pushed) with what it reads;
+    a model that does not load raises :class:`CheckpointError` first."""
+    load_perception(model)
+    source = resolve(model)
+    target = Path(policy_folder) / BUNDLED
+    if source.resolve() == target.resolve():
+        return target
+    target.mkdir(parents=True, exist_ok=True)
+    for name in (WEIGHTS_FILE, CONFIG_FILE):  # the config last: it marks a whole copy
+        data = (source / name).read_bytes()
+        write_atomically(target / name, lambda t, data=data: t.write_bytes(data))
+    return target
+
+
+def bundled_perception(policy: str | os.PathLike) -> Path | None:
+    """The perception model bundled with a policy checkpoint (folder or Hub id), or None."""
+    folder = resolve(policy) / BUNDLED
+    return folder if (folder / CONFIG_FILE).exists() else None
 
 
 class Tracker:
@@ -391,3 +418,36 @@ class Tracker:
                 out[j, 2:4] = self.smoothing * prev[i, 2:4] + (1 - self.smoothing) * measured
         self.previous = out
         return out
+
+
+def detect_episodes(
+    model: PerceptionModel,
+    states: np.ndarray,
+    speeds: np.ndarray,
+    episodes: np.ndarray,
+    batch_size: int = 256,
+) -> np.ndarray:
+    """The rows a driving agent gets step by step (``pipeline.agent.PolicyAgent``), for every
+    step of recorded episodes at once: ``states`` (N, 2, H, W) uint8 policy states, ``speeds``
+    (N,) odometer speeds [m/s], ``episodes`` (N,) each step's episode (its steps in order, one
+    episode's steps together) -> (N, rows, 5) float32. The frames are detected in batches; the
+    :class:`Tracker` then runs over each episode in order, as it does while driving."""
+    n = len(states)
+    rows = np.empty((n, model.config.rows, 5), np.float32)
+    ego = np.empty((n, 2), np.float32)
+    model.eval()
+    with torch.inference_mode():
+        for start in range(0, n, batch_size):
+            part = slice(start, start + batch_size)
+            frames = torch.from_numpy(np.ascontiguousarray(states[part]))
+            speed = torch.as_tensor(np.asarray(speeds[part], np.float32))
+            heatmap, regression, ego_velocity = model(frames, speed)
+            rows[part] = decode(heatmap, regression, ego_velocity, model.config).numpy()
+            ego[part] = ego_velocity.numpy() * model.config.velocity_scale
+    tracker = Tracker(model.config)
+    episodes = np.asarray(episodes)
+    for i in range(n):
+        if i == 0 or episodes[i] != episodes[i - 1]:
+            tracker.reset()
+        rows[i] = tracker(rows[i], ego[i])
+    return rows

@@ -38,3 +38,19 @@ class ReplayActor(torch.nn.Module):
 def replay_actor():
     """:class:`ReplayActor`, for tests that drive a recorded episode again."""
     return ReplayActor
+
+
+@pytest.fixture(scope="session")
+def overtake_perception(tmp_path_factory):
+    """A perception model fitted for real on a few driven overtaking episodes: its folder and
+    the stage's summary."""
+    from pipeline.perception import PerceptionStageConfig, train_perception
+
+    out = tmp_path_factory.mktemp("perception") / "overtake"
+    torch.manual_seed(0)
+    summary = train_perception(
+        PerceptionStageConfig(
+            scenario="overtake", out=str(out), episodes=4, steps=300, threads=1, progress=False
+        )
+    )
+    return out, summary

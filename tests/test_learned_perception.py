@@ -12,10 +12,8 @@ from evaluation.evaluate import EvaluateConfig, evaluate
 from evaluation.perception_eval import PerceptionEvalConfig, evaluate_perception, match
 from pipeline.agent import PolicyAgent
 from pipeline.perception import (
-    PerceptionStageConfig,
     drive_frames,
     perception_config,
-    train_perception,
 )
 from pipeline.protocol import policy_options
 from policies.checkpoint import CheckpointError, save_pretrained
@@ -23,19 +21,6 @@ from policies.config import PolicyConfig
 from policies.networks import make_actor
 from policies.perception import Tracker, decode, load_perception, targets
 from scenarios import ENV_IDS
-
-
-@pytest.fixture(scope="module")
-def overtake_perception(tmp_path_factory):
-    """A perception model fitted for real on a few driven overtaking episodes."""
-    out = tmp_path_factory.mktemp("perception") / "overtake"
-    torch.manual_seed(0)
-    summary = train_perception(
-        PerceptionStageConfig(
-            scenario="overtake", out=str(out), episodes=4, steps=300, threads=1, progress=False
-        )
-    )
-    return out, summary
 
 
 @pytest.mark.parametrize("scenario", ["overtake", "left_turn"])
@@ -151,7 +136,7 @@ def test_evaluate_records_the_learned_perception(overtake_perception, tmp_path):
     )
     assert result["protocol"]["perception"] == "learned"
     assert result["protocol"]["perception_model"] == str(out)
-    with pytest.raises(ValueError, match="perception must be exact or learned"):
+    with pytest.raises(ValueError, match="perception must be one of"):
         evaluate(
             EvaluateConfig(
                 checkpoint=str(checkpoint),

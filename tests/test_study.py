@@ -148,7 +148,8 @@ def stage_config(trial):
     return resolved(config, trial.name.split("/")[0])
 
 
-IGNORED = {"dataset", "demonstrations", "init", "out", "seed", "episodes", "threads", "device"}
+IGNORED = {"dataset", "demonstrations", "init", "out", "seed", "episodes", "threads", "device",
+           "perception_model"}  # fmt: skip
 """What a run's options may differ in from the study's: paths, seeds, budgets, resources."""
 
 
@@ -158,11 +159,13 @@ def recipe_of(config) -> dict:
 
 STUDY_OPTIONS = {
     "pipeline.record": {"scenario", "guide", "episodes", "dataset", "seed", "workers"},
-    "pipeline.pretrain": {"dataset", "policy", "out", "eval_episodes", "seed", "threads", "device"},
+    "pipeline.pretrain": {"dataset", "policy", "out", "eval_episodes", "seed", "threads", "device",
+                          "perception", "perception_model"},
     "pipeline.finetune": {"scenario", "method", "dataset", "demonstrations", "episodes", "seed",
-                          "out", "threads", "device", "init"},
+                          "out", "threads", "device", "init", "perception", "perception_model"},
 }  # fmt: skip
-"""The options the study may pass each stage: what to run, paths, seeds, budgets, resources."""
+"""The options the study may pass each stage: what to run, paths, seeds, budgets, resources, and
+the perception the policies read (the study's model)."""
 
 
 def test_the_study_passes_the_stages_only_paths_seeds_and_budgets():
