@@ -68,13 +68,15 @@ mcap-summary: install
 
 ## Behaviour cloning of the paper's TEBC (POLICY=tebc, the default) or BC (POLICY=bc) with the
 ## dataset's scenario recipe (both scenarios: the object-level actors), or of one actor kind
-## (POLICY=pta|cnn|objects|pooled); STEPS left out: the recipe's 4000:
+## (POLICY=pta|cnn|objects|pooled); STEPS left out: the recipe's 4000. PERCEPTION_MODEL=<make
+## perception's folder> bundles that model into the checkpoint; PERCEPTION=learned also clones
+## on its detections instead of the simulator's object list:
 ## make pretrain DATASET=datasets/overtake-demos OUT=outputs/overtake/tebc
 POLICY ?= tebc
 OUT ?= outputs/$(SCENARIO)/$(POLICY)
 pretrain: install
 	$(PY) -m pipeline.pretrain --dataset=$(DATASET) --policy=$(POLICY) --out=$(OUT) --seed=$(SEED) --device=$(DEVICE) \
-		$(if $(call given,STEPS),--steps=$(STEPS))
+		$(if $(call given,STEPS),--steps=$(STEPS)) --perception=$(PERCEPTION) $(if $(PERCEPTION_MODEL),--perception_model=$(PERCEPTION_MODEL))
 
 ## Online fine-tuning. DEMOS: the demonstrations the method preloads (read only); the run's
 ## episodes go to a dataset of its own (DATASET, default datasets/<scenario>-<method>-s<seed>;
@@ -89,14 +91,16 @@ RESUME ?= 0
 DEMOS ?= datasets/$(SCENARIO)-demos
 APPEND_TO_DEMOS ?= 0
 ## The scenario's recipe (pipeline/recipes.py) sets the rest; OBSERVATION=frames fine-tunes the
-## pixel actor instead of the object-level one (INIT from POLICY=pta or cnn).
+## pixel actor instead of the object-level one (INIT from POLICY=pta or cnn). PERCEPTION=learned
+## drives and replays with the perception model bundled in INIT (or PERCEPTION_MODEL).
 FT_EPISODES ?= $(if $(filter command line,$(origin EPISODES)),$(EPISODES),500)
 finetune: install
 	$(PY) -m pipeline.finetune --scenario=$(SCENARIO) --method=$(METHOD) $(if $(OBSERVATION),--observation=$(OBSERVATION)) $(if $(INIT),--init=$(INIT)) \
 		$(if $(filter command line,$(origin DATASET)),--dataset=$(DATASET)) --demonstrations=$(DEMOS) \
 		--episodes=$(FT_EPISODES) --seed=$(SEED) --guide=$(GUIDE) --realtime_factor=$(REALTIME) --device=$(DEVICE) \
 		--out=$(if $(filter command line,$(origin OUT)),$(OUT),outputs/$(SCENARIO)/$(METHOD)-s$(SEED)) \
-		$(if $(filter 1 true yes,$(RESUME)),--resume=true) $(if $(filter 1 true yes,$(APPEND_TO_DEMOS)),--append_to_demos=true)
+		$(if $(filter 1 true yes,$(RESUME)),--resume=true) $(if $(filter 1 true yes,$(APPEND_TO_DEMOS)),--append_to_demos=true) \
+		--perception=$(PERCEPTION) $(if $(PERCEPTION_MODEL),--perception_model=$(PERCEPTION_MODEL))
 
 ## The perception stage: drive the scenario for (frame, objects) pairs, fit the detector that
 ## gives the object-level policies their road users from the camera (docs/evaluation.md):

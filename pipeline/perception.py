@@ -63,6 +63,9 @@ class PerceptionStageConfig:
     """Highest traffic density of the driven episodes."""
     action_noise: float = 0.3
     """Std of the Gaussian noise on the expert's command, on every other episode."""
+    blind_spot_share: float = 0.5
+    """Fraction of the driven episodes with the test protocol's blind spot (spread evenly): a
+    car the blind spot cuts short is rare, and only those episodes show one."""
     noise_correlation: float = 0.0
     """Step-to-step correlation of that noise (an AR(1) process of the same std; 0 - white).
     Correlated noise makes the ego drift across its lane and into the next, as a policy that
@@ -227,6 +230,11 @@ def drive_frames(
     )
 
 
+def with_blind_spot(k: int, share: float) -> bool:
+    """Whether episode ``k`` has the blind spot, so that ``share`` of every run of episodes do."""
+    return int((k + 1) * share) > int(k * share)
+
+
 def training_frames(config: PerceptionStageConfig) -> Frames:
     """The stage's driven set: ``episodes`` training episodes from ``seed``."""
     check_training_seed(config.seed, config.episodes)
@@ -236,7 +244,10 @@ def training_frames(config: PerceptionStageConfig) -> Frames:
         config.scenario,
         [config.seed + k for k in range(n)],
         [float(d) for d in rng.uniform(config.density_low, config.density_high, n)],
-        [TEST_BLIND_SPOT if k % 2 else False for k in range(n)],
+        [
+            TEST_BLIND_SPOT if with_blind_spot(k, config.blind_spot_share) else False
+            for k in range(n)
+        ],  # fmt: skip
         [config.action_noise if k % 4 >= 2 else 0.0 for k in range(n)],
         progress=config.progress,
         desc=f"{config.scenario} frames",
