@@ -63,13 +63,6 @@ class PerceptionStageConfig:
     """Highest traffic density of the driven episodes."""
     action_noise: float = 0.3
     """Std of the Gaussian noise on the expert's command, on every other episode."""
-    blind_spot_share: float = 0.5
-    """Fraction of the driven episodes with the test protocol's blind spot (spread evenly): a
-    car the blind spot cuts short is rare, and only those episodes show one."""
-    noise_correlation: float = 0.0
-    """Step-to-step correlation of that noise (an AR(1) process of the same std; 0 - white).
-    Correlated noise makes the ego drift across its lane and into the next, as a policy that
-    errs does, so the frames hold road users beside and behind it at every offset."""
     steps: int = 3000
     """Gradient steps of the fit."""
     batch_size: int = 64
@@ -78,11 +71,6 @@ class PerceptionStageConfig:
     """Adam learning rate (cosine-decayed to zero over ``steps``)."""
     channels: int = 32
     """Feature channels of the detector (``PerceptionConfig.channels``)."""
-    hard_weight: float = 4.0
-    """A frame with a road user it shows only in part (its centre beyond the image's border or
-    inside the blind spot: a car entering the frame or leaving the blind spot) is drawn this many
-    times as often in the fit (1 - uniform). They are few, and a miss there costs the closed loop
-    most (docs/experiments.md)."""
     threads: int = 2
     """torch CPU threads."""
     progress: bool = True
@@ -176,7 +164,6 @@ def drive_frames(
     noise: list[float],
     progress: bool = True,
     desc: str = "frames",
-    correlation: float = 0.0,
 ) -> Frames:
     """Drive one expert episode per seed (its density, blind spot and command noise) and keep
     every step's policy state, exact object rows, speed and world velocity."""
@@ -195,7 +182,6 @@ def drive_frames(
         observation, _ = env.reset(seed=seed)
         expert.reset()
         previous = to_grayscale(observation["image"])
-        drift = None
         done = False
         while not done:
             image = to_grayscale(observation["image"])
@@ -209,13 +195,7 @@ def drive_frames(
             previous = image
             action = np.asarray(expert(env), np.float32)
             if std > 0:
-                fresh = rng.normal(0.0, std, action.shape)
-                drift = (
-                    fresh
-                    if drift is None
-                    else correlation * drift + np.sqrt(1.0 - correlation**2) * fresh
-                )
-                action = np.clip(action + drift, -1, 1)
+                action = np.clip(action + rng.normal(0.0, std, action.shape), -1, 1)
             observation, _, terminated, truncated, _ = env.step(action.astype(np.float32))
             done = terminated or truncated
     for env in envs.values():
@@ -230,11 +210,6 @@ def drive_frames(
     )
 
 
-def with_blind_spot(k: int, share: float) -> bool:
-    """Whether episode ``k`` has the blind spot, so that ``share`` of every run of episodes do."""
-    return int((k + 1) * share) > int(k * share)
-
-
 def training_frames(config: PerceptionStageConfig) -> Frames:
     """The stage's driven set: ``episodes`` training episodes from ``seed``."""
     check_training_seed(config.seed, config.episodes)
@@ -244,14 +219,10 @@ def training_frames(config: PerceptionStageConfig) -> Frames:
         config.scenario,
         [config.seed + k for k in range(n)],
         [float(d) for d in rng.uniform(config.density_low, config.density_high, n)],
-        [
-            TEST_BLIND_SPOT if with_blind_spot(k, config.blind_spot_share) else False
-            for k in range(n)
-        ],  # fmt: skip
+        [TEST_BLIND_SPOT if k % 2 else False for k in range(n)],
         [config.action_noise if k % 4 >= 2 else 0.0 for k in range(n)],
         progress=config.progress,
         desc=f"{config.scenario} frames",
-        correlation=config.noise_correlation,
     )
 
 
@@ -293,10 +264,8 @@ def fit(model: PerceptionModel, frames: Frames, config: PerceptionStageConfig) -
     curve, running = [], {}
     bar = tqdm(range(config.steps), desc="fit perception", disable=not config.progress)
     model.train()
-    weight = np.where(partly_shown(frames, config.scenario).any(axis=1), config.hard_weight, 1.0)
-    chance = weight / weight.sum()
     for step in bar:
-        rows = generator.choice(len(frames), config.batch_size, p=chance)
+        rows = generator.integers(0, len(frames), config.batch_size)
         states, speed, target, velocity = batch_tensors(frames, rows, model.config)
         loss, terms = perception_loss(model, states, speed, target, velocity)
         optimizer.zero_grad(set_to_none=True)
@@ -319,8 +288,6 @@ def train_perception(config: PerceptionStageConfig) -> dict:
     """Drive, fit, save; returns the summary written to ``<out>/perception_train.json``."""
     if config.steps < 1 or config.batch_size < 1 or config.episodes < 1:
         raise ValueError("steps, batch_size and episodes must be at least 1")
-    if config.hard_weight < 1:
-        raise ValueError(f"--hard_weight must be 1 or more, got {config.hard_weight}")
     out = Path(config.out or f"outputs/{config.scenario}/perception")
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
