@@ -71,14 +71,6 @@ class PerceptionStageConfig:
     """Adam learning rate (cosine-decayed to zero over ``steps``)."""
     channels: int = 32
     """Feature channels of the detector (``PerceptionConfig.channels``)."""
-    occluders: bool = True
-    """Compose the blind spot in the fit instead of driving with it: the episodes are driven
-    without one, keeping each frame's road-only layer and each road user's footprint box, and
-    every sample gets, by thirds, no occluder, the test's blind spot, or a rectangle of the
-    road-only layer anywhere (10-40% of the frame each way), a road user it hides wholly left out
-    of the labels. A car entering or leaving the blind spot is rare in driven frames; a car at
-    the edge of some occluder is in every other sample (False - half the episodes driven with
-    the test's blind spot, no composition)."""
     threads: int = 2
     """torch CPU threads."""
     progress: bool = True
@@ -97,11 +89,6 @@ class Frames:
     ego_velocity: np.ndarray
     blind_spot: np.ndarray
     episode: np.ndarray
-    road: np.ndarray | None = None
-    """(N, 2, H, W) uint8: the policy states' road-only layers (the ego alone on the road), when
-    driven with ``layers``."""
-    boxes: np.ndarray | None = None
-    """(N, rows, 4) float32: each object row's footprint box in pixels (x0, y0, x1, y1)."""
 
     def __len__(self) -> int:
         return len(self.states)
@@ -177,13 +164,10 @@ def drive_frames(
     noise: list[float],
     progress: bool = True,
     desc: str = "frames",
-    layers: bool = False,
 ) -> Frames:
     """Drive one expert episode per seed (its density, blind spot and command noise) and keep
-    every step's policy state, exact object rows, speed and world velocity; with ``layers``,
-    also its road-only layer and the rows' footprint boxes (episodes without a blind spot)."""
+    every step's policy state, exact object rows, speed and world velocity."""
     states, objects, speeds, velocities, hidden, index = [], [], [], [], [], []
-    roads, boxes = [], []
     envs: dict = {}
     expert = make_expert(scenario)
     episodes = list(zip(seeds, densities, blind_spots, noise, strict=True))
@@ -198,17 +182,11 @@ def drive_frames(
         observation, _ = env.reset(seed=seed)
         expert.reset()
         previous = to_grayscale(observation["image"])
-        previous_road = None
         done = False
         while not done:
             image = to_grayscale(observation["image"])
             vehicle = env.unwrapped.vehicle
             states.append(np.stack([previous, image]))
-            if layers:
-                road = to_grayscale(env.unwrapped.camera_layers()[1])
-                roads.append(np.stack([road if previous_road is None else previous_road, road]))
-                boxes.append(env.unwrapped.road_user_boxes())
-                previous_road = road
             objects.append(observation["objects"])
             speeds.append(observation["state"][0])
             velocities.append(np.asarray(vehicle.velocity, np.float32))
@@ -229,8 +207,6 @@ def drive_frames(
         np.asarray(velocities, np.float32),
         np.asarray(hidden, bool),
         np.asarray(index, np.int64),
-        np.asarray(roads, np.uint8) if layers else None,
-        np.asarray(boxes, np.float32) if layers else None,
     )
 
 
@@ -243,68 +219,11 @@ def training_frames(config: PerceptionStageConfig) -> Frames:
         config.scenario,
         [config.seed + k for k in range(n)],
         [float(d) for d in rng.uniform(config.density_low, config.density_high, n)],
-        [TEST_BLIND_SPOT if k % 2 and not config.occluders else False for k in range(n)],
+        [TEST_BLIND_SPOT if k % 2 else False for k in range(n)],
         [config.action_noise if k % 4 >= 2 else 0.0 for k in range(n)],
         progress=config.progress,
         desc=f"{config.scenario} frames",
-        layers=config.occluders,
     )
-
-
-def blind_spot_rectangle(scenario: str) -> tuple[int, int, int, int]:
-    """The test's blind spot in pixels ``(x0, y0, x1, y1)``, as the scenario places it."""
-    camera = SCENARIO_CAMERAS[scenario]
-    x0, y0, x1, y1 = camera.blind_spot
-    w, h = camera.width, camera.height
-    return int(x0 * w), int(y0 * h), int(x1 * w), int(y1 * h)
-
-
-def behind_occluder(
-    state: np.ndarray,
-    road: np.ndarray,
-    objects: np.ndarray,
-    boxes: np.ndarray,
-    rectangle: tuple[int, int, int, int],
-    size: tuple[int, int],
-) -> tuple[np.ndarray, np.ndarray]:
-    """One policy state and its object rows with the pixel ``rectangle`` filled from the
-    road-only layer ``road``, as the ``road_users`` blind spot composes its frames; a row whose
-    footprint box (``boxes``) the rectangle and the frame's border (``size``: width, height)
-    hide wholly is emptied, by the rule of ``DrivingScenario.camera_shows``."""
-    x0, y0, x1, y1 = rectangle
-    state, objects = state.copy(), objects.copy()
-    state[:, y0:y1, x0:x1] = road[:, y0:y1, x0:x1]
-    low = np.maximum(boxes[:, :2], 0.0)
-    high = np.minimum(boxes[:, 2:], np.asarray(size, np.float32))
-    beyond = (low < (x0, y0)).any(axis=1) | (high > (x1, y1)).any(axis=1)
-    objects[(objects[:, 4] >= 0) & ~beyond] = (0.0, 0.0, 0.0, 0.0, -1.0)
-    return state, objects
-
-
-def occlude(
-    frames: Frames, rows: np.ndarray, scenario: str, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
-    """The policy states and object rows of the samples ``rows`` behind occluders (see
-    ``PerceptionStageConfig.occluders``): by thirds none, the test's blind spot, or a random
-    rectangle (:func:`behind_occluder`)."""
-    states, objects = frames.states[rows].copy(), frames.objects[rows].copy()
-    camera = SCENARIO_CAMERAS[scenario]
-    w, h = camera.width, camera.height
-    for i, row in enumerate(rows):
-        kind = rng.integers(3)
-        if kind == 0:
-            continue
-        if kind == 1:
-            rectangle = blind_spot_rectangle(scenario)
-        else:
-            x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, h))
-            x1 = min(w, x0 + int(rng.integers(w // 10, 2 * w // 5 + 1)))
-            y1 = min(h, y0 + int(rng.integers(h // 10, 2 * h // 5 + 1)))
-            rectangle = (x0, y0, x1, y1)
-        states[i], objects[i] = behind_occluder(
-            states[i], frames.road[row], objects[i], frames.boxes[row], rectangle, (w, h)
-        )
-    return states, objects
 
 
 def partly_shown(frames: Frames, scenario: str) -> np.ndarray:
@@ -326,22 +245,11 @@ def partly_shown(frames: Frames, scenario: str) -> np.ndarray:
     return (outside | hidden) & (frames.objects[:, :, 4] >= 0)
 
 
-def batch_tensors(
-    frames: Frames,
-    rows: np.ndarray,
-    config: PerceptionConfig,
-    scenario: str | None = None,
-    rng: np.random.Generator | None = None,
-) -> tuple:
-    """The model's inputs and targets for the samples ``rows`` (behind :func:`occlude`'s
-    occluders where ``frames`` has its layers and ``scenario`` and ``rng`` are given)."""
-    if frames.road is not None and rng is not None:
-        states, objects = occlude(frames, rows, scenario, rng)
-    else:
-        states, objects = frames.states[rows], frames.objects[rows]
-    target = targets(objects, frames.ego_velocity[rows], config)
+def batch_tensors(frames: Frames, rows: np.ndarray, config: PerceptionConfig) -> tuple:
+    """The model's inputs and targets for the samples ``rows``."""
+    target = targets(frames.objects[rows], frames.ego_velocity[rows], config)
     return (
-        torch.from_numpy(states),
+        torch.from_numpy(frames.states[rows]),
         torch.from_numpy(frames.speed[rows]),
         {key: torch.from_numpy(value) for key, value in target.items()},
         torch.from_numpy(frames.ego_velocity[rows]),
@@ -358,9 +266,7 @@ def fit(model: PerceptionModel, frames: Frames, config: PerceptionStageConfig) -
     model.train()
     for step in bar:
         rows = generator.integers(0, len(frames), config.batch_size)
-        states, speed, target, velocity = batch_tensors(
-            frames, rows, model.config, config.scenario, generator
-        )
+        states, speed, target, velocity = batch_tensors(frames, rows, model.config)
         loss, terms = perception_loss(model, states, speed, target, velocity)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -382,22 +382,6 @@ class DrivingScenario(AbstractEnv):
     # --- camera ---------------------------------------------------------------------------------
     def camera_image(self) -> np.ndarray:
         """The ego-centred RGB frame, (H, W, 3) uint8, with the blind spot hidden if set."""
-        self._place_camera()
-        if self.blind_spot == "road_users":
-            image, road_only = self._render_camera_and_road()
-        else:
-            image = self._render_camera()
-        if self.blind_spot:
-            x0, y0, x1, y1 = self._blind_spot_pixels()
-            region = (slice(y0, y1), slice(x0, x1))
-            if self.blind_spot == "road_users":
-                image[region] = road_only[region]
-            else:
-                image[region] = self.camera.empty_colour if self.blind_spot == "empty" else 0
-        return np.ascontiguousarray(image, dtype=np.uint8)
-
-    def _place_camera(self) -> None:
-        """The camera's offscreen viewer (made on first use), following the ego."""
         if self._camera_viewer is None:
             viewer_config = dict(self.config)
             viewer_config.update(
@@ -411,39 +395,27 @@ class DrivingScenario(AbstractEnv):
             )
             self._camera_viewer = EnvViewer(self, config=viewer_config)
         self._camera_viewer.observer_vehicle = self.vehicle
-
-    def camera_layers(self) -> tuple[np.ndarray, np.ndarray]:
-        """The camera frame without any blind spot, and the same frame with the ego alone on the
-        road ((H, W, 3) uint8 RGB each): the two layers the ``road_users`` blind spot composes
-        its frame from, so that a blind spot of any place can be composed from them."""
-        self._place_camera()
-        image, road_only = self._render_camera_and_road()
-        return np.ascontiguousarray(image), np.ascontiguousarray(road_only)
-
-    def footprint_box(self, road_user) -> np.ndarray:
-        """The camera-pixel box ``(x0, y0, x1, y1)`` of ``road_user``'s footprint (unclipped)."""
-        camera = self.camera
-        size = np.array([camera.width, camera.height], dtype=float)
-        centre = np.array(camera.centering) * size  # the camera follows the ego, unrotated
-        corners = (road_user.polygon()[:4] - self.vehicle.position) * camera.scaling + centre
-        return np.concatenate([corners.min(axis=0), corners.max(axis=0)])
-
-    def road_user_boxes(self) -> np.ndarray:
-        """``(ROAD_USER_ROWS, 4)`` float32: the :meth:`footprint_box` of each row of
-        :meth:`visible_road_users`, in its order (empty rows zeros)."""
-        boxes = np.zeros((ROAD_USER_ROWS, 4), np.float32)
-        shown = self._shown_road_users()[:ROAD_USER_ROWS]
-        for k, user in enumerate(shown):
-            boxes[k] = self.footprint_box(user)
-        return boxes
+        if self.blind_spot == "road_users":
+            image, road_only = self._render_camera_and_road()
+        else:
+            image = self._render_camera()
+        if self.blind_spot:
+            x0, y0, x1, y1 = self._blind_spot_pixels()
+            region = (slice(y0, y1), slice(x0, x1))
+            if self.blind_spot == "road_users":
+                image[region] = road_only[region]
+            else:
+                image[region] = self.camera.empty_colour if self.blind_spot == "empty" else 0
+        return np.ascontiguousarray(image, dtype=np.uint8)
 
     def camera_shows(self, road_user) -> bool:
         """Whether the camera frame shows any part of ``road_user``: its footprint reaches into
         the image and, with the blind spot on, not only into the blind-spot region."""
         camera = self.camera
         size = np.array([camera.width, camera.height], dtype=float)
-        box = self.footprint_box(road_user)
-        low, high = np.maximum(box[:2], 0.0), np.minimum(box[2:], size)
+        centre = np.array(camera.centering) * size  # the camera follows the ego, unrotated
+        corners = (road_user.polygon()[:4] - self.vehicle.position) * camera.scaling + centre
+        low, high = np.maximum(corners.min(axis=0), 0.0), np.minimum(corners.max(axis=0), size)
         if (low >= high).any():
             return False
         if not self.blind_spot:
@@ -456,23 +428,19 @@ class DrivingScenario(AbstractEnv):
         ``ROAD_USER_FIELDS``)."""
         ego = self.vehicle
         rows = []
-        for user in self._shown_road_users():
+        for user in self._other_road_users():
+            if not self.camera_shows(user):
+                continue
             offset = (user.position - ego.position) / 40.0
             velocity = user.speed * np.array([np.cos(user.heading), np.sin(user.heading)]) / 10.0
             rows.append([*offset, *velocity, float(isinstance(user, Pedestrian))])
+        rows.sort(key=lambda row: row[0] ** 2 + row[1] ** 2)
         table = np.zeros((ROAD_USER_ROWS, len(ROAD_USER_FIELDS)), np.float32)
         table[:, -1] = -1.0
         if rows:
             rows = np.asarray(rows[:ROAD_USER_ROWS], np.float32)
             table[: len(rows)] = rows
         return table
-
-    def _shown_road_users(self) -> list:
-        """The road users :meth:`camera_shows`, nearest first."""
-        ego = self.vehicle.position
-        shown = [user for user in self._other_road_users() if self.camera_shows(user)]
-        # the sort key of the rows (their scaled offsets), so that ties order alike
-        return sorted(shown, key=lambda u: float(np.sum(((u.position - ego) / 40.0) ** 2)))
 
     def _blind_spot_pixels(self) -> tuple[int, int, int, int]:
         """The blind-spot region in pixels: (x0, y0, x1, y1), x1 and y1 exclusive."""

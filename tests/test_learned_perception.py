@@ -12,18 +12,15 @@ from evaluation.evaluate import EvaluateConfig, evaluate
 from evaluation.perception_eval import PerceptionEvalConfig, evaluate_perception, match
 from pipeline.agent import PolicyAgent
 from pipeline.perception import (
-    behind_occluder,
-    blind_spot_rectangle,
     drive_frames,
     perception_config,
 )
-from pipeline.protocol import TEST_BLIND_SPOT, policy_options
+from pipeline.protocol import policy_options
 from policies.checkpoint import CheckpointError, save_pretrained
 from policies.config import PolicyConfig
 from policies.networks import make_actor
 from policies.perception import Tracker, decode, load_perception, targets
 from scenarios import ENV_IDS
-from scenarios.state import to_grayscale
 
 
 @pytest.mark.parametrize("scenario", ["overtake", "left_turn"])
@@ -185,38 +182,3 @@ def test_decode_merges_peaks_that_point_at_one_car_but_keeps_pedestrians_apart()
     kinds = rows[rows[:, 4] >= 0, 4]
     assert (kinds == 0).sum() == 1
     assert (kinds == 1).sum() == 2
-
-
-@pytest.mark.parametrize("scenario", ["overtake", "left_turn"])
-def test_an_occluder_composed_in_the_fit_is_the_tests_blind_spot(scenario):
-    """The test's blind spot composed from a frame driven without it (its road-only layer, the
-    footprint boxes) gives the frame and the object rows the simulator gives with it on."""
-    clear = gym.make(ENV_IDS[scenario], density=1.0)
-    blind = gym.make(ENV_IDS[scenario], density=1.0, blind_spot=TEST_BLIND_SPOT)
-    action = np.zeros(clear.action_space.shape, np.float32)
-    camera = clear.unwrapped.camera
-    hidden = 0
-    for seed in (5, 6, 7):
-        (a, _), (b, _) = clear.reset(seed=seed), blind.reset(seed=seed)
-        for _ in range(30):
-            full, road = clear.unwrapped.camera_layers()
-            np.testing.assert_array_equal(full, a["image"])
-            state, objects = behind_occluder(
-                to_grayscale(a["image"])[None],
-                to_grayscale(road)[None],
-                a["objects"],
-                clear.unwrapped.road_user_boxes(),
-                blind_spot_rectangle(scenario),
-                (camera.width, camera.height),
-            )
-            np.testing.assert_array_equal(state[0], to_grayscale(b["image"]))
-            shown = objects[objects[:, 4] >= 0]
-            np.testing.assert_array_equal(shown, b["objects"][b["objects"][:, 4] >= 0])
-            hidden += int((a["objects"][:, 4] >= 0).sum() - len(shown))
-            a, _, done, cut, _ = clear.step(action)
-            b, *_ = blind.step(action)
-            if done or cut:
-                break
-    clear.close()
-    blind.close()
-    assert hidden > 0, "no road user was in the blind spot: the test shows nothing"
