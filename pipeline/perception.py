@@ -71,12 +71,6 @@ class PerceptionStageConfig:
     """Adam learning rate (cosine-decayed to zero over ``steps``)."""
     channels: int = 32
     """Feature channels of the detector (``PerceptionConfig.channels``)."""
-    camera_expert: bool = True
-    """Drive the blind-spot episodes without command noise with the expert deciding from what
-    the camera shows (``perception="camera"``) instead of the simulator's state: it changes
-    lane or turns into what the blind spot hides, as a policy on the camera does, so the frames
-    hold the road users such a policy meets just before its mistakes. The full-knowledge expert
-    waits for them, and its frames hardly show them (docs/experiments.md)."""
     threads: int = 2
     """torch CPU threads."""
     progress: bool = True
@@ -170,20 +164,16 @@ def drive_frames(
     noise: list[float],
     progress: bool = True,
     desc: str = "frames",
-    knows: list[str] | None = None,
 ) -> Frames:
-    """Drive one expert episode per seed (its density, blind spot, command noise and what the
-    expert decides from: ``knows``, ``full`` or ``camera``, default full) and keep every step's
-    policy state, exact object rows, speed and world velocity."""
+    """Drive one expert episode per seed (its density, blind spot and command noise) and keep
+    every step's policy state, exact object rows, speed and world velocity."""
     states, objects, speeds, velocities, hidden, index = [], [], [], [], [], []
     envs: dict = {}
-    experts = {name: make_expert(scenario, perception=name) for name in ("full", "camera")}
-    knows = knows or ["full"] * len(seeds)
-    episodes = list(zip(seeds, densities, blind_spots, noise, knows, strict=True))
-    for k, (seed, density, blind_spot, std, known) in enumerate(
+    expert = make_expert(scenario)
+    episodes = list(zip(seeds, densities, blind_spots, noise, strict=True))
+    for k, (seed, density, blind_spot, std) in enumerate(
         tqdm(episodes, desc=desc, disable=not progress)
     ):
-        expert = experts[known]
         key = (round(float(density), 6), blind_spot)
         if key not in envs:
             envs[key] = gym.make(ENV_IDS[scenario], density=key[0], blind_spot=blind_spot)
@@ -233,7 +223,6 @@ def training_frames(config: PerceptionStageConfig) -> Frames:
         [config.action_noise if k % 4 >= 2 else 0.0 for k in range(n)],
         progress=config.progress,
         desc=f"{config.scenario} frames",
-        knows=["camera" if config.camera_expert and k % 4 == 1 else "full" for k in range(n)],
     )
 
 
