@@ -13,7 +13,9 @@ are matched to the simulator's exact rows of the same kind (nearest pairs within
 - ``position``: the exact rows, the matched ones at the detector's positions - only its
   position errors;
 - ``velocity``: the exact rows, the matched ones with the detector's velocities - only its
-  velocity errors.
+  velocity errors;
+- ``drawn``: the exact rows of the road users the frame draws at least one pixel of
+  (``DrivingScenario.drawn_road_users``) - a perfect detector's, the camera's information bound.
 
 A mode that loses as much as ``learned`` names the error that costs the driving.
 Writes ``gap.json``: success and collision rate per mode.
@@ -42,7 +44,7 @@ from policies.perception import Tracker, load_perception
 from scenarios.base import STATE_FIELDS
 from scenarios.state import FrameStacker, object_state
 
-MODES = ("exact", "learned", "missed", "false", "position", "velocity")
+MODES = ("exact", "learned", "missed", "false", "position", "velocity", "drawn")
 
 
 @dataclass
@@ -64,8 +66,9 @@ class GapConfig:
 class BlendedAgent:
     """An object-level policy reading the exact rows, the detector's, or a blend (``MODES``)."""
 
-    def __init__(self, actor, perception, mode: str, radius: float = 2.0) -> None:
+    def __init__(self, actor, perception, mode: str, radius: float = 2.0, env=None) -> None:
         self.actor, self.perception, self.mode, self.radius = actor, perception, mode, radius
+        self.env = env  # the scenario, for ``drawn``
         self.frames = FrameStacker()
         self.tracker = Tracker(perception.config)
         self.scales = (perception.config.position_scale, perception.config.velocity_scale)
@@ -112,7 +115,10 @@ class BlendedAgent:
         speed = float(observation["state"][STATE_FIELDS.index("speed")])
         found, ego_velocity = self.perception.detect_numpy(state, speed)
         found = self.tracker(found, ego_velocity)
-        rows = self.rows(observation["objects"], found)
+        if self.mode == "drawn":
+            rows = self.env.unwrapped.drawn_road_users(observation["image"])
+        else:
+            rows = self.rows(observation["objects"], found)
         policy_state = torch.from_numpy(object_state(rows, observation["state"]))[None]
         return np.clip(self.actor(policy_state).numpy()[0], -1, 1).astype(np.float32)
 
@@ -136,9 +142,8 @@ def perception_gap(config: GapConfig) -> dict:
         for seed in range(config.seeds):
             seeds = evaluation_seeds(seed, config.episodes, "test")
             densities = evaluation_densities(seed, config.episodes, 0.6, 0.8, "test")
-            agent = BlendedAgent(actor, perception, mode)
             rows += drive_unguided(
-                lambda env, agent=agent: agent,
+                lambda env, mode=mode: BlendedAgent(actor, perception, mode, env=env),
                 scenario,
                 seeds,
                 densities,

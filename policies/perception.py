@@ -330,7 +330,8 @@ def load_perception(path_or_repo_id: str | os.PathLike) -> PerceptionModel:
     values = read_marked_config(folder, FORMAT, FORMAT_VERSION, "perception checkpoint")
     trained = values.pop("trained", {})
     try:
-        model = PerceptionModel(PerceptionConfig.from_dict(values))
+        with torch.random.fork_rng(devices=[]):  # loading leaves the caller's draws as they were
+            model = PerceptionModel(PerceptionConfig.from_dict(values))
         model.load_state_dict(load_file(folder / WEIGHTS_FILE))
     except FileNotFoundError as error:
         raise CheckpointError(f"{folder / WEIGHTS_FILE} is missing") from error

@@ -382,19 +382,7 @@ class DrivingScenario(AbstractEnv):
     # --- camera ---------------------------------------------------------------------------------
     def camera_image(self) -> np.ndarray:
         """The ego-centred RGB frame, (H, W, 3) uint8, with the blind spot hidden if set."""
-        if self._camera_viewer is None:
-            viewer_config = dict(self.config)
-            viewer_config.update(
-                {
-                    "offscreen_rendering": True,
-                    "screen_width": self.camera.width,
-                    "screen_height": self.camera.height,
-                    "scaling": self.camera.scaling,
-                    "centering_position": list(self.camera.centering),
-                }
-            )
-            self._camera_viewer = EnvViewer(self, config=viewer_config)
-        self._camera_viewer.observer_vehicle = self.vehicle
+        self._place_camera()
         if self.blind_spot == "road_users":
             image, road_only = self._render_camera_and_road()
         else:
@@ -408,14 +396,28 @@ class DrivingScenario(AbstractEnv):
                 image[region] = self.camera.empty_colour if self.blind_spot == "empty" else 0
         return np.ascontiguousarray(image, dtype=np.uint8)
 
+    def _place_camera(self) -> None:
+        """The camera's offscreen viewer (made on first use), following the ego."""
+        if self._camera_viewer is None:
+            viewer_config = dict(self.config)
+            viewer_config.update(
+                {
+                    "offscreen_rendering": True,
+                    "screen_width": self.camera.width,
+                    "screen_height": self.camera.height,
+                    "scaling": self.camera.scaling,
+                    "centering_position": list(self.camera.centering),
+                }
+            )
+            self._camera_viewer = EnvViewer(self, config=viewer_config)
+        self._camera_viewer.observer_vehicle = self.vehicle
+
     def camera_shows(self, road_user) -> bool:
         """Whether the camera frame shows any part of ``road_user``: its footprint reaches into
         the image and, with the blind spot on, not only into the blind-spot region."""
-        camera = self.camera
-        size = np.array([camera.width, camera.height], dtype=float)
-        centre = np.array(camera.centering) * size  # the camera follows the ego, unrotated
-        corners = (road_user.polygon()[:4] - self.vehicle.position) * camera.scaling + centre
-        low, high = np.maximum(corners.min(axis=0), 0.0), np.minimum(corners.max(axis=0), size)
+        size = np.array([self.camera.width, self.camera.height], dtype=float)
+        box = self.footprint_box(road_user)
+        low, high = np.maximum(box[:2], 0.0), np.minimum(box[2:], size)
         if (low >= high).any():
             return False
         if not self.blind_spot:
@@ -441,6 +443,55 @@ class DrivingScenario(AbstractEnv):
             rows = np.asarray(rows[:ROAD_USER_ROWS], np.float32)
             table[: len(rows)] = rows
         return table
+
+    def drawn_road_users(self, image: np.ndarray) -> np.ndarray:
+        """The rows of :meth:`visible_road_users` whose road user has at least one pixel drawn
+        in ``image``, this step's camera frame: a pixel inside its footprint's box, outside the
+        blind spot, that differs from the frame with the ego alone on the road. The list counts
+        a road user whose footprint reaches past the blind spot's edge or the frame's by less
+        than a pixel; the frame draws nothing of it, and no detector can report it (the camera's
+        information bound, ``lab.perception_gap``'s ``drawn`` mode). Renders the frame's road
+        layer again: a diagnostic's cost, not a step's."""
+        self._place_camera()
+        _, road_only = self._render_camera_and_road()
+        drawn = (np.asarray(image) != road_only).any(axis=-1)
+        if self.blind_spot:
+            x0, y0, x1, y1 = self._blind_spot_pixels()
+            drawn[y0:y1, x0:x1] = False
+        size = np.array([self.camera.width, self.camera.height])
+        table = self.visible_road_users()
+        kept = [
+            row
+            for row, user in zip(table, self._shown_road_users(), strict=False)
+            if self._drawn_pixels(user, drawn, size) > 0
+        ]
+        out = np.zeros_like(table)
+        out[:, -1] = -1.0
+        if kept:
+            out[: len(kept)] = np.asarray(kept)
+        return out
+
+    def _drawn_pixels(self, road_user, drawn: np.ndarray, size: np.ndarray) -> int:
+        box = self.footprint_box(road_user)
+        low = np.floor(np.maximum(box[:2], 0.0)).astype(int)
+        high = np.ceil(np.minimum(box[2:], size)).astype(int)
+        if (low >= high).any():
+            return 0
+        return int(drawn[low[1] : high[1], low[0] : high[0]].sum())
+
+    def _shown_road_users(self) -> list:
+        """The road users :meth:`camera_shows`, nearest first (the order of the rows)."""
+        ego = self.vehicle.position
+        shown = [user for user in self._other_road_users() if self.camera_shows(user)]
+        return sorted(shown, key=lambda u: float(np.sum(((u.position - ego) / 40.0) ** 2)))
+
+    def footprint_box(self, road_user) -> np.ndarray:
+        """The camera-pixel box ``(x0, y0, x1, y1)`` of ``road_user``'s footprint (unclipped)."""
+        camera = self.camera
+        size = np.array([camera.width, camera.height], dtype=float)
+        centre = np.array(camera.centering) * size  # the camera follows the ego, unrotated
+        corners = (road_user.polygon()[:4] - self.vehicle.position) * camera.scaling + centre
+        return np.concatenate([corners.min(axis=0), corners.max(axis=0)])
 
     def _blind_spot_pixels(self) -> tuple[int, int, int, int]:
         """The blind-spot region in pixels: (x0, y0, x1, y1), x1 and y1 exclusive."""

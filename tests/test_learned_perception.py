@@ -15,7 +15,7 @@ from pipeline.perception import (
     drive_frames,
     perception_config,
 )
-from pipeline.protocol import policy_options
+from pipeline.protocol import TEST_BLIND_SPOT, policy_options
 from policies.checkpoint import CheckpointError, save_pretrained
 from policies.config import PolicyConfig
 from policies.networks import make_actor
@@ -182,3 +182,37 @@ def test_decode_merges_peaks_that_point_at_one_car_but_keeps_pedestrians_apart()
     kinds = rows[rows[:, 4] >= 0, 4]
     assert (kinds == 0).sum() == 1
     assert (kinds == 1).sum() == 2
+
+
+def test_loading_a_perception_model_leaves_the_callers_random_draws(overtake_perception):
+    """A stage that loads (or bundles) a perception model before it draws its networks' weights
+    draws the same weights as without it: a run's seed means the same with either perception."""
+    torch.manual_seed(3)
+    plain = torch.rand(4)
+    torch.manual_seed(3)
+    load_perception(overtake_perception[0])
+    assert torch.equal(torch.rand(4), plain)
+
+
+def test_the_drawn_road_users_are_the_listed_ones_with_a_pixel_in_the_frame():
+    """``drawn_road_users`` keeps every road user whose whole footprint the frame shows and
+    drops only listed ones."""
+    env = gym.make(ENV_IDS["overtake"], density=1.0, blind_spot=TEST_BLIND_SPOT)
+    observation, _ = env.reset(seed=4)
+    scene, whole = env.unwrapped, 0
+    camera = scene.camera
+    for _ in range(20):
+        listed, drawn = observation["objects"], scene.drawn_road_users(observation["image"])
+        shown = listed[listed[:, 4] >= 0]
+        kept = drawn[drawn[:, 4] >= 0]
+        assert all(any(np.array_equal(row, other) for other in shown) for row in kept)
+        for user, row in zip(scene._shown_road_users(), shown, strict=False):
+            x0, y0, x1, y1 = scene.footprint_box(user)
+            bx0, by0, bx1, by1 = scene._blind_spot_pixels()
+            inside = x0 >= 0 and y0 >= 0 and x1 <= camera.width and y1 <= camera.height
+            if inside and (x0 >= bx1 or y0 >= by1):  # whole in view, clear of the blind spot
+                whole += 1
+                assert any(np.array_equal(row, other) for other in kept)
+        observation, *_ = env.step(np.zeros(1, np.float32))
+    env.close()
+    assert whole > 10
