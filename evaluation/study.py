@@ -33,7 +33,7 @@ from pathlib import Path
 
 import draccus
 
-from evaluation.report import ReportConfig, report, table_markdown
+from evaluation.report import LEARNED, ReportConfig, report, table_markdown
 from pipeline.cli import one_line_errors
 from pipeline.perception import PERCEPTION_MODES
 from pipeline.protocol import TEST_BLIND_SPOT
@@ -320,9 +320,10 @@ def _perception_trial(scenario: str, root: Path) -> Trial:
         f"--scenario={scenario}",
         f"--out={folder}",
         "--seed=0",
-        "--threads=1",
+        "--threads=2",
     ]
-    return Trial(f"{scenario}/perception", folder, command)
+    # on the path to every clone (it bundles the model): both cores
+    return Trial(f"{scenario}/perception", folder, command, cpus=2)
 
 
 def _perception_args(profile: Profile, scenario: str, root: Path) -> tuple[list[str], list[str]]:
@@ -564,6 +565,9 @@ def study(config: StudyConfig) -> dict:
         )
         tables = json.loads((path.parent / "table_ii.json").read_text())
         summary["table"] = table_markdown(tables.get(TEST_BLIND_SPOT, {}))
+        learned = tables.get(f"{TEST_BLIND_SPOT}, {LEARNED}")
+        if learned:
+            summary["learned_table"] = table_markdown(learned)
         summary["report"] = str(path)
     return summary
 
@@ -578,6 +582,8 @@ def main() -> None:
     summary = study(config)
     if "table" in summary:
         print(summary["table"])
+    if "learned_table" in summary:
+        print(f"From the camera (learned perception):\n{summary['learned_table']}")
     print(
         f"study {config.profile}: ran {len(summary['ran'])}, skipped {len(summary['skipped'])} "
         f"already finished; runs in {summary['root']}"
