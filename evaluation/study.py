@@ -263,7 +263,7 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
         record = _record_trial(profile, scenario, root, demos)
         trials.append(record)
         if profile.learns_perception:
-            trials.append(_perception_trial(scenario, root))
+            trials.append(_perception_trial(scenario, root, device))
         methods = [m for m in profile.methods if recipe(scenario).offers(m)]
         bc_needed = set(profile.baselines) | {
             METHODS[m].init for m in methods if METHODS[m].pretrained
@@ -312,7 +312,7 @@ def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> T
     )
 
 
-def _perception_trial(scenario: str, root: Path) -> Trial:
+def _perception_trial(scenario: str, root: Path, device: str) -> Trial:
     """The perception stage: drive frames, fit the detector (``make perception``)."""
     folder = root / scenario / "perception"
     command = PYTHON + [
@@ -321,6 +321,7 @@ def _perception_trial(scenario: str, root: Path) -> Trial:
         f"--out={folder}",
         "--seed=0",
         "--threads=2",
+        f"--device={device}",
     ]
     # on the path to every clone (it bundles the model): both cores
     return Trial(f"{scenario}/perception", folder, command, cpus=2)

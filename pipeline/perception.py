@@ -32,6 +32,7 @@ from pipeline.protocol import (
     check_training_seed,
     checkpoint_folder,
 )
+from policies.device import resolve_device
 from policies.perception import (
     PerceptionConfig,
     PerceptionModel,
@@ -73,6 +74,9 @@ class PerceptionStageConfig:
     """Feature channels of the detector (``PerceptionConfig.channels``)."""
     threads: int = 2
     """torch CPU threads."""
+    device: str = "auto"
+    """Where the fit runs - auto (CUDA when available), cpu or cuda; the model is saved for the
+    CPU either way."""
     progress: bool = True
     """Show progress bars."""
 
@@ -259,6 +263,7 @@ def batch_tensors(frames: Frames, rows: np.ndarray, config: PerceptionConfig) ->
 def fit(model: PerceptionModel, frames: Frames, config: PerceptionStageConfig) -> list[dict]:
     """Adam with a cosine schedule on random batches; returns the loss curve (every 100 steps)."""
     generator = np.random.default_rng(config.seed)
+    device = next(model.parameters()).device
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.steps)
     curve, running = [], {}
@@ -267,6 +272,8 @@ def fit(model: PerceptionModel, frames: Frames, config: PerceptionStageConfig) -
     for step in bar:
         rows = generator.integers(0, len(frames), config.batch_size)
         states, speed, target, velocity = batch_tensors(frames, rows, model.config)
+        states, speed, velocity = states.to(device), speed.to(device), velocity.to(device)
+        target = {key: value.to(device) for key, value in target.items()}
         loss, terms = perception_loss(model, states, speed, target, velocity)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -295,8 +302,8 @@ def train_perception(config: PerceptionStageConfig) -> dict:
     frames = training_frames(config)
     driven = time.perf_counter() - start
     model = PerceptionModel(perception_config(config.scenario, channels=config.channels))
-    curve = fit(model, frames, config)
-    model.eval()
+    curve = fit(model.to(resolve_device(config.device)), frames, config)
+    model.cpu().eval()
     summary = {
         "scenario": config.scenario,
         "frames": len(frames),
