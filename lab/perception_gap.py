@@ -54,7 +54,8 @@ class GapConfig:
     perception_model: str = "outputs/left_turn/perception"
     """The perception checkpoint."""
     modes: list[str] = field(default_factory=lambda: list(MODES))
-    """Which modes to drive."""
+    """Which modes to drive (quote ``"false"`` on the command line: draccus reads a bare false as
+    the boolean)."""
     episodes: int = 50
     """Test episodes per evaluation seed."""
     seeds: int = 3
