@@ -28,7 +28,13 @@ import torch
 from pipeline.cli import one_line_errors
 from pipeline.perception import Frames, drive_frames, partly_shown
 from pipeline.protocol import TEST_BLIND_SPOT, evaluation_densities, evaluation_seeds
-from policies.perception import KINDS, PerceptionModel, Tracker, decode, load_perception
+from policies.perception import (
+    KINDS,
+    PerceptionModel,
+    detect_frames,
+    load_perception,
+    track_episodes,
+)
 
 
 @dataclass
@@ -56,24 +62,8 @@ class PerceptionEvalConfig:
 def detect_all(model: PerceptionModel, frames: Frames, batch: int = 256) -> tuple:
     """The model's rows for every sample, ``(N, rows, 5)``, one frame pair each, and the same
     rows with the velocities a :class:`Tracker` gives over each episode."""
-    out, ego = [], []
-    with torch.inference_mode():
-        for start in range(0, len(frames), batch):
-            states = torch.from_numpy(frames.states[start : start + batch])
-            speed = torch.from_numpy(frames.speed[start : start + batch])
-            heatmap, regression, ego_velocity = model(states, speed)
-            out.append(decode(heatmap, regression, ego_velocity, model.config).numpy())
-            ego.append(ego_velocity.numpy() * model.config.velocity_scale)
-    if not out:
-        empty = np.zeros((0, model.config.rows, 5), np.float32)
-        return empty, empty
-    rows, ego_velocity = np.concatenate(out), np.concatenate(ego)
-    tracker, tracked = Tracker(model.config), np.empty_like(rows)
-    for i in range(len(rows)):
-        if i == 0 or frames.episode[i] != frames.episode[i - 1]:
-            tracker.reset()
-        tracked[i] = tracker(rows[i], ego_velocity[i])
-    return rows, tracked
+    rows, ego = detect_frames(model, frames.states, frames.speed, batch)
+    return rows, track_episodes(rows, ego, frames.episode, model.config)
 
 
 def match(truth: np.ndarray, found: np.ndarray, radius: float) -> list[tuple[int, int, float]]:

@@ -250,11 +250,17 @@ def learned_views(
     (each stacked with its predecessor in the episode, as the policy state is), their
     velocities tracked over each episode: what ``pipeline.agent.PolicyAgent`` gives the actor
     while driving with the same model. The ego's row stays its odometry."""
-    first = np.concatenate([[True], episode[1:] != episode[:-1]])
-    index = np.arange(len(episode))
-    states = policy_state(images[np.where(first, index, index - 1)], images)
+    states = stacked_states(images, episode)
     speeds = np.asarray(ego_state, np.float32)[:, STATE_FIELDS.index("speed")]
     return object_state(detect_episodes(perception, states, speeds, episode), ego_state)
+
+
+def stacked_states(images: np.ndarray, episode: np.ndarray) -> np.ndarray:
+    """The pixel policy states of RGB ``images`` ordered by episode, then step: each frame
+    stacked with its predecessor in the episode, the first frame repeated."""
+    first = np.concatenate([[True], episode[1:] != episode[:-1]])
+    index = np.arange(len(episode))
+    return policy_state(images[np.where(first, index, index - 1)], images)
 
 
 def assemble(
@@ -273,11 +279,10 @@ def assemble(
     """Transitions from per-step columns ordered by episode, then step. ``views``: the RGB
     frames (frames; stacked here with their predecessors) or the object states (objects).
     Without the guide's labels, it labelled the steps it drove (``action``, ``is_intervention``)."""
-    first = np.concatenate([[True], episode[1:] != episode[:-1]])
     last = np.concatenate([episode[1:] != episode[:-1], [True]])
     index = np.arange(len(episode))
     if observation == "frames":
-        state = policy_state(views[np.where(first, index, index - 1)], views)
+        state = stacked_states(views, episode)
     else:
         state = np.asarray(views, np.float32)
     done = np.asarray(done).reshape(-1).astype(bool)

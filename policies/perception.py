@@ -421,18 +421,12 @@ class Tracker:
         return out
 
 
-def detect_episodes(
-    model: PerceptionModel,
-    states: np.ndarray,
-    speeds: np.ndarray,
-    episodes: np.ndarray,
-    batch_size: int = 256,
-) -> np.ndarray:
-    """The rows a driving agent gets step by step (``pipeline.agent.PolicyAgent``), for every
-    step of recorded episodes at once: ``states`` (N, 2, H, W) uint8 policy states, ``speeds``
-    (N,) odometer speeds [m/s], ``episodes`` (N,) each step's episode (its steps in order, one
-    episode's steps together) -> (N, rows, 5) float32. The frames are detected in batches; the
-    :class:`Tracker` then runs over each episode in order, as it does while driving."""
+def detect_frames(
+    model: PerceptionModel, states: np.ndarray, speeds: np.ndarray, batch_size: int = 256
+) -> tuple[np.ndarray, np.ndarray]:
+    """Detections of many policy states at once, in batches: ``states`` (N, 2, H, W) uint8,
+    ``speeds`` (N,) odometer speeds [m/s] -> the rows of each frame pair alone (N, rows, 5)
+    float32 and the ego's estimated world velocity (N, 2) [m/s]."""
     n = len(states)
     rows = np.empty((n, model.config.rows, 5), np.float32)
     ego = np.empty((n, 2), np.float32)
@@ -445,10 +439,32 @@ def detect_episodes(
             heatmap, regression, ego_velocity = model(frames, speed)
             rows[part] = decode(heatmap, regression, ego_velocity, model.config).numpy()
             ego[part] = ego_velocity.numpy() * model.config.velocity_scale
-    tracker = Tracker(model.config)
+    return rows, ego
+
+
+def track_episodes(
+    rows: np.ndarray, ego: np.ndarray, episodes: np.ndarray, config: PerceptionConfig
+) -> np.ndarray:
+    """:func:`detect_frames`' rows with the velocities a :class:`Tracker` gives over each
+    episode (``episodes``: each step's episode, its steps in order, together), as it does while
+    driving; a new array."""
+    tracker, tracked = Tracker(config), np.empty_like(rows)
     episodes = np.asarray(episodes)
-    for i in range(n):
+    for i in range(len(rows)):
         if i == 0 or episodes[i] != episodes[i - 1]:
             tracker.reset()
-        rows[i] = tracker(rows[i], ego[i])
-    return rows
+        tracked[i] = tracker(rows[i], ego[i])
+    return tracked
+
+
+def detect_episodes(
+    model: PerceptionModel,
+    states: np.ndarray,
+    speeds: np.ndarray,
+    episodes: np.ndarray,
+    batch_size: int = 256,
+) -> np.ndarray:
+    """The rows a driving agent gets step by step (``pipeline.agent.PolicyAgent``), for every
+    step of recorded episodes at once (:func:`detect_frames`, then :func:`track_episodes`)."""
+    rows, ego = detect_frames(model, states, speeds, batch_size)
+    return track_episodes(rows, ego, episodes, model.config)

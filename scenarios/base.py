@@ -430,13 +430,10 @@ class DrivingScenario(AbstractEnv):
         ``ROAD_USER_FIELDS``)."""
         ego = self.vehicle
         rows = []
-        for user in self._other_road_users():
-            if not self.camera_shows(user):
-                continue
+        for user in self._shown_road_users():
             offset = (user.position - ego.position) / 40.0
             velocity = user.speed * np.array([np.cos(user.heading), np.sin(user.heading)]) / 10.0
             rows.append([*offset, *velocity, float(isinstance(user, Pedestrian))])
-        rows.sort(key=lambda row: row[0] ** 2 + row[1] ** 2)
         table = np.zeros((ROAD_USER_ROWS, len(ROAD_USER_FIELDS)), np.float32)
         table[:, -1] = -1.0
         if rows:
@@ -482,8 +479,13 @@ class DrivingScenario(AbstractEnv):
     def _shown_road_users(self) -> list:
         """The road users :meth:`camera_shows`, nearest first (the order of the rows)."""
         ego = self.vehicle.position
+
+        def distance(user) -> float:  # of the rows' scaled offsets, as they are ordered
+            dx, dy = (user.position - ego) / 40.0
+            return dx**2 + dy**2
+
         shown = [user for user in self._other_road_users() if self.camera_shows(user)]
-        return sorted(shown, key=lambda u: float(np.sum(((u.position - ego) / 40.0) ** 2)))
+        return sorted(shown, key=distance)
 
     def footprint_box(self, road_user) -> np.ndarray:
         """The camera-pixel box ``(x0, y0, x1, y1)`` of ``road_user``'s footprint (unclipped)."""
