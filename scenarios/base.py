@@ -12,9 +12,8 @@ import numpy as np
 from gymnasium import spaces
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.envs.common.action import ActionType
-from highway_env.envs.common.graphics import EnvViewer, ObservationGraphics
+from highway_env.envs.common.graphics import EnvViewer
 from highway_env.envs.common.observation import ObservationType
-from highway_env.road.graphics import RoadGraphics
 
 from scenarios.config import BLIND_SPOT_MODES, REWARD_TERMS, CameraConfig, RewardConfig
 from scenarios.geometry import NO_CONFLICT_TTC, time_to_collision
@@ -381,20 +380,34 @@ class DrivingScenario(AbstractEnv):
 
     # --- camera ---------------------------------------------------------------------------------
     def camera_image(self) -> np.ndarray:
-        """The ego-centred RGB frame, (H, W, 3) uint8, with the blind spot hidden if set."""
+        """The ego-centred RGB frame, (H, W, 3) uint8, with the blind spot hidden if set.
+
+        In ``road_users`` mode (the test protocol's) the frame draws the road and, whole, the
+        road users :meth:`camera_shows`: a road user wholly inside the blind spot is not drawn,
+        one that reaches out of it is drawn entire, as a bird's-eye perception raster draws a
+        detected object's box. The frame so draws exactly the road users the object list
+        (``observation["objects"]``) holds, and a perfect detector of the frame can match it.
+        """
         self._place_camera()
         if self.blind_spot == "road_users":
-            image, road_only = self._render_camera_and_road()
-        else:
-            image = self._render_camera()
+            return np.ascontiguousarray(self._render_shown_road_users(), dtype=np.uint8)
+        image = self._render_camera()
         if self.blind_spot:
             x0, y0, x1, y1 = self._blind_spot_pixels()
             region = (slice(y0, y1), slice(x0, x1))
-            if self.blind_spot == "road_users":
-                image[region] = road_only[region]
-            else:
-                image[region] = self.camera.empty_colour if self.blind_spot == "empty" else 0
+            image[region] = self.camera.empty_colour if self.blind_spot == "empty" else 0
         return np.ascontiguousarray(image, dtype=np.uint8)
+
+    def _render_shown_road_users(self) -> np.ndarray:
+        """The frame with only the ego and the road users :meth:`camera_shows` on the road."""
+        shown = {id(user) for user in self._other_road_users() if self.camera_shows(user)}
+        vehicles, objects = self.road.vehicles, self.road.objects
+        self.road.vehicles = [v for v in vehicles if v is self.vehicle or id(v) in shown]
+        self.road.objects = [o for o in objects if id(o) in shown]
+        try:
+            return self._render_camera()
+        finally:
+            self.road.vehicles, self.road.objects = vehicles, objects
 
     def _place_camera(self) -> None:
         """The camera's offscreen viewer (made on first use), following the ego."""
@@ -443,16 +456,21 @@ class DrivingScenario(AbstractEnv):
 
     def drawn_road_users(self, image: np.ndarray) -> np.ndarray:
         """The rows of :meth:`visible_road_users` whose road user has at least one pixel drawn
-        in ``image``, this step's camera frame: a pixel inside its footprint's box, outside the
-        blind spot, that differs from the frame with the ego alone on the road. The list counts
-        a road user whose footprint reaches past the blind spot's edge or the frame's by less
-        than a pixel; the frame draws nothing of it, and no detector can report it (the camera's
-        information bound, ``lab.perception_gap``'s ``drawn`` mode). Renders the frame's road
-        layer again: a diagnostic's cost, not a step's."""
+        in ``image``, this step's camera frame: a pixel inside its footprint's box (outside a
+        blanked ``empty`` or ``black`` blind spot) that differs from the frame with the ego
+        alone on the road. The list counts a road user whose footprint reaches into the frame by
+        less than a pixel; the frame may draw nothing of it, and no detector can report it (the
+        camera's information bound, ``lab.perception_gap``'s ``drawn`` mode). Renders the
+        frame's road layer again: a diagnostic's cost, not a step's."""
         self._place_camera()
-        _, road_only = self._render_camera_and_road()
+        vehicles, objects = self.road.vehicles, self.road.objects
+        self.road.vehicles, self.road.objects = [self.vehicle], []
+        try:
+            road_only = self._render_camera()
+        finally:
+            self.road.vehicles, self.road.objects = vehicles, objects
         drawn = (np.asarray(image) != road_only).any(axis=-1)
-        if self.blind_spot:
+        if self.blind_spot and self.blind_spot != "road_users":
             x0, y0, x1, y1 = self._blind_spot_pixels()
             drawn[y0:y1, x0:x1] = False
         size = np.array([self.camera.width, self.camera.height])
@@ -505,36 +523,6 @@ class DrivingScenario(AbstractEnv):
         """One frame of the camera, as highway-env's viewer draws it."""
         self._camera_viewer.display()
         return self._camera_viewer.get_image()
-
-    def _render_camera_and_road(self) -> tuple[np.ndarray, np.ndarray]:
-        """The frame, and the frame with the ego alone on the road, drawing the road once: the
-        road's lanes and markings are most of a frame's cost, and the road users are drawn on a
-        copy of it in the order ``EnvViewer.display`` draws them."""
-        viewer = self._camera_viewer
-        surface = viewer.sim_surface
-        surface.move_display_window_to(viewer.window_position())
-        RoadGraphics.display(self.road, surface)
-        road = surface.copy()
-        vehicles, objects = self.road.vehicles, self.road.objects
-        self.road.vehicles, self.road.objects = [self.vehicle], []
-        try:
-            self._draw_road_users(surface)
-            road_only = viewer.get_image()
-        finally:
-            self.road.vehicles, self.road.objects = vehicles, objects
-        surface.blit(road, (0, 0))
-        self._draw_road_users(surface)
-        return viewer.get_image(), road_only
-
-    def _draw_road_users(self, surface) -> None:
-        RoadGraphics.display_road_objects(self.road, surface, offscreen=True)
-        RoadGraphics.display_traffic(
-            self.road,
-            surface,
-            simulation_frequency=self.config["simulation_frequency"],
-            offscreen=True,
-        )
-        ObservationGraphics.display(self.observation_type, surface)
 
     def close(self) -> None:
         if self._camera_viewer is not None:

@@ -55,10 +55,11 @@ class CameraConfig:
 
 BLIND_SPOT_MODES = ("road_users", "empty", "black")
 """How the blind spot hides its region: ``road_users`` (the test protocol's) drops the road users
-there (vehicles, pedestrians) and keeps the road and its markings, as a bird's-eye perception
-raster does when its sensors miss the objects but the map is known; ``empty`` shows the bare
-surface (nothing at all is perceived there: road users and markings vanish); ``black`` a dead
-patch of the sensor (a black block)."""
+wholly inside it (vehicles, pedestrians) and keeps the road and its markings, as a bird's-eye
+perception raster does when its sensors miss the objects but the map is known; a road user that
+reaches out of the region is detected, and drawn whole (``DrivingScenario.camera_image``);
+``empty`` shows the bare surface (nothing at all is perceived there: road users and markings
+vanish); ``black`` a dead patch of the sensor (a black block)."""
 
 
 REWARD_TERMS = ("success", "collision", "route_off", "speed", "comfort")

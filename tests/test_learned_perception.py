@@ -194,25 +194,27 @@ def test_loading_a_perception_model_leaves_the_callers_random_draws(overtake_per
     assert torch.equal(torch.rand(4), plain)
 
 
-def test_the_drawn_road_users_are_the_listed_ones_with_a_pixel_in_the_frame():
-    """``drawn_road_users`` keeps every road user whose whole footprint the frame shows and
-    drops only listed ones."""
-    env = gym.make(ENV_IDS["overtake"], density=1.0, blind_spot=TEST_BLIND_SPOT)
+@pytest.mark.parametrize("scenario", ["overtake", "left_turn"])
+def test_the_protocol_frame_draws_every_listed_road_user(scenario):
+    """Under the test protocol's blind spot the frame draws every listed road user, those that
+    reach out of the blind spot included (drawn whole): a perfect detector of the frame can
+    match ``exact``, short only of road users entering the frame's edge by under a pixel."""
+    env = gym.make(ENV_IDS[scenario], density=1.0, blind_spot=TEST_BLIND_SPOT)
     observation, _ = env.reset(seed=4)
-    scene, whole = env.unwrapped, 0
-    camera = scene.camera
-    for _ in range(20):
-        listed, drawn = observation["objects"], scene.drawn_road_users(observation["image"])
-        shown = listed[listed[:, 4] >= 0]
-        kept = drawn[drawn[:, 4] >= 0]
-        assert all(any(np.array_equal(row, other) for other in shown) for row in kept)
-        for user, row in zip(scene._shown_road_users(), shown, strict=False):
-            x0, y0, x1, y1 = scene.footprint_box(user)
-            bx0, by0, bx1, by1 = scene._blind_spot_pixels()
-            inside = x0 >= 0 and y0 >= 0 and x1 <= camera.width and y1 <= camera.height
-            if inside and (x0 >= bx1 or y0 >= by1):  # whole in view, clear of the blind spot
-                whole += 1
-                assert any(np.array_equal(row, other) for other in kept)
-        observation, *_ = env.step(np.zeros(1, np.float32))
+    scene, reaching = env.unwrapped, 0
+    size = np.array([scene.camera.width, scene.camera.height])
+    bx0, by0, bx1, by1 = scene._blind_spot_pixels()
+    for _ in range(60):
+        drawn = scene.drawn_road_users(observation["image"])
+        for user, row in zip(scene._shown_road_users(), observation["objects"], strict=False):
+            box = scene.footprint_box(user)
+            shown = np.minimum(box[2:], size) - np.maximum(box[:2], 0.0)
+            if (shown >= 1.0).all():
+                assert any(np.array_equal(row, other) for other in drawn)
+            x0, y0, x1, y1 = box
+            reaching += bool(x0 < bx1 and y0 < by1 and x1 > bx0 and y1 > by0)
+        observation, _, terminated, truncated, _ = env.step(np.zeros(1, np.float32))
+        if terminated or truncated:
+            break
     env.close()
-    assert whole > 10
+    assert reaching > 0, "no road user reached out of the blind spot: the test saw no edge"

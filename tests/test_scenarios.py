@@ -113,7 +113,9 @@ def test_blind_spot_hides_its_region_and_nothing_else(env_id, mode):
 @pytest.mark.parametrize("env_id", IDS)
 @pytest.mark.parametrize("mode", [True, "road_users"])
 def test_the_road_users_blind_spot_drops_road_users_and_keeps_the_road(env_id, mode):
-    """The protocol's blind spot: a road user inside the region is not seen, the markings are."""
+    """The protocol's blind spot: a road user wholly inside the region is not drawn (nor
+    listed), the markings are; one that reaches out of it is drawn whole (and listed), so the
+    frame draws what ``observation["objects"]`` holds."""
     env = gym.make(env_id, blind_spot=mode)
     base = env.unwrapped
     assert base.blind_spot == "road_users"
@@ -125,23 +127,27 @@ def test_the_road_users_blind_spot_drops_road_users_and_keeps_the_road(env_id, m
     for _ in range(20):  # into the intersection, where the left-turn region shows road
         env.step(np.array([0.6 if env_id == IDS[1] else 0.0]))
     other = next(v for v in base.road.vehicles if v is not base.vehicle)
+    base.road.vehicles, base.road.objects = [base.vehicle, other], []
     # put a car where the region shows: its centre at the region's middle, in world metres
     centre_px = np.array([(x0 + x1) / 2 * w, (y0 + y1) / 2 * h])
     ego_px = np.array([camera.centering[0] * w, camera.centering[1] * h])
     other.position = base.vehicle.position + (centre_px - ego_px) / camera.scaling
     other.heading = base.vehicle.heading
-    blind = base.camera_image()
+    hidden = base.camera_image()
+    assert not base.camera_shows(other)
+    # then its front half a pixel past the region's right edge
+    front = base.footprint_box(other)[2]
+    other.position = other.position + np.array([(int(x1 * w) + 0.5 - front) / camera.scaling, 0])
+    assert base.camera_shows(other)
+    reaching = base.camera_image()
     base.blind_spot = False
     plain = base.camera_image()
+    np.testing.assert_array_equal(reaching, plain)  # drawn whole, inside the region too
+    assert (plain[region] != hidden[region]).any(), "the car shows in the region unhidden"
     base.road.vehicles = [base.vehicle]
-    base.road.objects = []
     road_only = base.camera_image()
-    assert (plain[region] != road_only[region]).any(), "the car shows in the region unhidden"
-    np.testing.assert_array_equal(blind[region], road_only[region])
+    np.testing.assert_array_equal(hidden, road_only)
     assert len(np.unique(road_only[region].reshape(-1, 3), axis=0)) > 1, "markings stay"
-    outside = np.ones(plain.shape[:2], bool)
-    outside[region] = False
-    np.testing.assert_array_equal(blind[outside], plain[outside])
 
 
 @pytest.mark.parametrize("env_id", IDS)
