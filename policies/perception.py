@@ -369,15 +369,19 @@ def bundled_perception(policy: str | os.PathLike) -> Path | None:
 
 
 class Tracker:
-    """Velocities smoothed over an episode's frames, as a detector's tracker does.
+    """Velocities filtered over an episode's frames, as a detector's tracker does.
 
     Two frames 0.2 s apart at 2 pixels per metre leave a road user's displacement quantised to
-    half a metre, so one frame pair's velocity is a few m/s off. The tracker follows each road
-    user from step to step - the previous detections moved by their velocity and by the ego's
-    own motion, matched to the current ones of the same kind within ``gate`` metres - and
-    blends each step's two measurements (the model's velocity and the position difference) into
-    the track's estimate with weight ``1 - smoothing``. A detection that matches no track starts
-    one with the model's velocity. Works on the rows of :func:`decode`.
+    half a metre, so one frame pair's velocity is a metre per second or more off. The tracker
+    keeps a constant-velocity Kalman filter per road user (per axis: its position relative to
+    the ego and its world velocity, one covariance shared by both axes): each step it predicts
+    the tracks forward by their velocity less the ego's own motion, matches each detection to
+    the nearest unused track of its kind within ``gate`` metres, and updates the track with the
+    detection's position (std ``position_noise``) and the model's velocity (std
+    ``velocity_noise``), with ``acceleration_noise`` of process noise. A detection that matches
+    no track starts one from its own measurements; a track no detection matches ends. A track
+    seen for a second converges to the velocity its positions give, a few tenths of a metre per
+    second off. Works on the rows of :func:`decode`; only the velocities are replaced.
     """
 
     def __init__(
@@ -385,39 +389,69 @@ class Tracker:
         config: PerceptionConfig,
         interval: float = 0.2,
         gate: float = 2.0,
-        smoothing: float = 0.6,
+        position_noise: float = 0.3,
+        velocity_noise: float = 1.5,
+        acceleration_noise: float = 2.0,
     ) -> None:
-        self.config, self.interval, self.gate, self.smoothing = config, interval, gate, smoothing
-        self.previous: np.ndarray | None = None
+        self.config, self.interval, self.gate = config, interval, gate
+        dt = interval
+        self.transition = np.array([[1.0, dt], [0.0, 1.0]])
+        self.process = acceleration_noise**2 * np.array(
+            [[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]]
+        )
+        self.measurement = np.diag([position_noise**2, velocity_noise**2])
+        self.reset()
 
     def reset(self) -> None:
-        self.previous = None
+        """Forget the tracks (a new episode)."""
+        self.kinds = np.zeros(0)
+        self.positions = np.zeros((0, 2))  # relative to the ego [m]
+        self.velocities = np.zeros((0, 2))  # world [m/s]
+        self.covariances = np.zeros((0, 2, 2))  # of (position, velocity), per axis
 
     def __call__(self, rows: np.ndarray, ego_velocity: np.ndarray) -> np.ndarray:
         """``rows`` (rows, 5) of this step and the ego's world velocity [m/s] -> the rows with
         tracked velocities."""
         p, v = self.config.position_scale, self.config.velocity_scale
         out = rows.copy()
-        shown = out[:, 4] >= 0
-        if self.previous is not None and shown.any():
-            prev = self.previous[self.previous[:, 4] >= 0]
-            # where each previous road user should be now, relative to the ego [m]
-            predicted = prev[:, :2] * p + (prev[:, 2:4] * v - ego_velocity) * self.interval
-            used: set[int] = set()
-            for j in np.flatnonzero(shown):
-                same = np.flatnonzero(prev[:, 4] == out[j, 4])
-                if len(same) == 0:
+        shown = np.flatnonzero(out[:, 4] >= 0)
+        measured_p, measured_v = out[shown, :2] * p, out[shown, 2:4] * v
+        # predict every track one interval on
+        predicted = self.positions + (self.velocities - ego_velocity) * self.interval
+        velocities = self.velocities
+        f = self.transition
+        covariances = f @ self.covariances @ f.T + self.process
+        # match each detection to the nearest unused track of its kind within the gate
+        track = np.full(len(shown), -1)
+        used: set[int] = set()
+        for n, j in enumerate(shown):
+            same = np.flatnonzero(self.kinds == out[j, 4])
+            if len(same) == 0:
+                continue
+            distance = np.linalg.norm(predicted[same] - measured_p[n], axis=1)
+            for i in same[np.argsort(distance)]:
+                if i in used:
                     continue
-                distance = np.linalg.norm(predicted[same] - out[j, :2] * p, axis=1)
-                order = [i for i in same[np.argsort(distance)] if i not in used]
-                if not order or np.linalg.norm(predicted[order[0]] - out[j, :2] * p) > self.gate:
-                    continue
-                i = order[0]
-                used.add(i)
-                moved = (out[j, :2] - prev[i, :2]) * p / self.interval + ego_velocity
-                measured = 0.5 * (moved / v + out[j, 2:4])
-                out[j, 2:4] = self.smoothing * prev[i, 2:4] + (1 - self.smoothing) * measured
-        self.previous = out
+                if np.linalg.norm(predicted[i] - measured_p[n]) <= self.gate:
+                    track[n] = i
+                    used.add(i)
+                break
+        # update the matched tracks; start new ones at the measurements
+        new_p, new_v = measured_p.copy(), measured_v.copy()
+        new_c = np.repeat(self.measurement[None], len(shown), axis=0)
+        matched = np.flatnonzero(track >= 0)
+        if len(matched):
+            i = track[matched]
+            prior = covariances[i]
+            gain = prior @ np.linalg.inv(prior + self.measurement)
+            state = np.stack([predicted[i], velocities[i]], axis=1)  # (n, 2 [p, v], 2 axes)
+            z = np.stack([measured_p[matched], measured_v[matched]], axis=1)
+            state = state + gain @ (z - state)
+            new_p[matched], new_v[matched] = state[:, 0], state[:, 1]
+            new_c[matched] = (np.eye(2) - gain) @ prior
+        self.kinds = out[shown, 4].copy()
+        self.positions, self.velocities, self.covariances = new_p, new_v, new_c
+        out[shown, 2:4] = new_v / v
         return out
 
 

@@ -165,7 +165,7 @@ def test_the_tracker_smooths_noisy_velocities_over_an_episode():
     assert len(noisy_errors) > 100
     assert np.median(tracked_errors) < 0.5 * np.median(noisy_errors)
     tracker.reset()
-    assert tracker.previous is None
+    assert len(tracker.kinds) == 0
 
 
 def test_decode_merges_peaks_that_point_at_one_car_but_keeps_pedestrians_apart():
