@@ -60,6 +60,8 @@ class GapConfig:
     """Test episodes per evaluation seed."""
     seeds: int = 3
     """Evaluation seeds of the test protocol."""
+    protocol: str = "test"
+    """Whose episodes: test (the reported breakdowns) or validation (experiments that tune)."""
     out: str = "outputs/lab/perception_gap"
     """Folder for gap.json."""
 
@@ -136,13 +138,14 @@ def perception_gap(config: GapConfig) -> dict:
         "checkpoint": config.checkpoint,
         "perception_model": config.perception_model,
         "episodes": config.episodes * config.seeds,
+        "protocol": config.protocol,
         "modes": {},
     }
     for mode in config.modes:
         rows = []
         for seed in range(config.seeds):
-            seeds = evaluation_seeds(seed, config.episodes, "test")
-            densities = evaluation_densities(seed, config.episodes, 0.6, 0.8, "test")
+            seeds = evaluation_seeds(seed, config.episodes, config.protocol)
+            densities = evaluation_densities(seed, config.episodes, 0.6, 0.8, config.protocol)
             rows += drive_unguided(
                 lambda env, mode=mode: BlendedAgent(actor, perception, mode, env=env),
                 scenario,
