@@ -13,8 +13,10 @@ for a CPU:
   U-Net skip), give the heads their grid: two pedestrians walking 1-2 m apart fall in cells of
   their own (at 4 pixels they shared one, or suppressed each other's peak);
 - per cell, a heatmap for each kind (car, pedestrian) peaks at the cell holding a road user's
-  centre; a regression gives the centre's position inside the cell and the road user's velocity
-  relative to the ego's (its motion between the two frames);
+  centre; a regression gives the centre's position relative to the cell and the road user's
+  velocity relative to the ego's (its motion between the two frames), trained on the 3x3 cells
+  around a car's centre (``car_cells``), so that a peak a cell off still decodes to the centre
+  (each road user weighs the same in the loss);
 - the ego's own velocity (the frames are world-aligned, so the ego's heading turns it) comes from
   the features at the ego's cells and its odometer speed, and is added to every relative velocity;
 - decoding keeps each heatmap's local maxima above ``threshold``, merges those of a kind within
@@ -87,6 +89,9 @@ class PerceptionConfig:
     """Heatmap score above which a local maximum is a detection."""
     sigma: float = 0.75
     """Std of the Gaussian around each centre cell in the training heatmap [cells]."""
+    car_cells: int = 1
+    """Cells each way around a car's centre cell whose regression is trained to point at its
+    centre (1: the 3x3 around it), so that a peak a cell off decodes to the centre."""
 
     def __post_init__(self) -> None:
         if min(self.width, self.height, self.channels, self.rows) < 1:
@@ -236,14 +241,20 @@ def targets(
 ) -> dict[str, np.ndarray]:
     """Training targets from the exact object rows ``(B, rows, 5)`` and the ego's world velocity
     ``(B, 2)`` [m/s]: ``heatmap`` (B, 2, h, w) Gaussians around each centre cell (1 at the cell),
-    and per road user its ``index`` (sample, row, column), ``kind``, ``offset`` [cells] and
-    ``velocity`` relative to the ego / ``velocity_scale``."""
+    and per regressed cell its ``index`` (sample, row, column), ``kind``, ``offset`` to the road
+    user's centre [cells], ``velocity`` relative to the ego / ``velocity_scale``, ``centre``
+    (whether it is the centre cell) and ``weight`` (1 / its road user's cells). A car's
+    regression is trained on the cells within ``car_cells`` of its centre cell (a cell shared by
+    two cars goes to the nearer centre), so that a heatmap peak a cell off its centre still
+    decodes to it; a pedestrian's on its cell."""
     h, w = config.grid
     s, (ex, ey) = config.stride, config.ego_pixel
     heatmap = np.zeros((len(objects), len(KINDS), h, w), np.float32)
     yy, xx = np.mgrid[0:h, 0:w]
-    index, kinds, offsets, velocities = [], [], [], []
+    entries: list[tuple] = []
+    user = 0  # a running id of the road users, to weigh each one's cells together
     for i, table in enumerate(np.asarray(objects, np.float32)):
+        cells: dict[tuple[int, int, int], tuple] = {}  # (kind, row, col) -> nearest's entry
         for dx, dy, vx, vy, kind in table[table[:, 4] >= 0]:
             x = ex + dx * config.position_scale * config.scaling
             y = ey + dy * config.position_scale * config.scaling
@@ -252,18 +263,37 @@ def targets(
             k = int(kind)
             gauss = np.exp(-((xx - col) ** 2 + (yy - row) ** 2) / (2 * config.sigma**2))
             heatmap[i, k] = np.maximum(heatmap[i, k], gauss)
-            index.append((i, row, col))
-            kinds.append(k)
-            offsets.append((x / s - col, y / s - row))
             relative = np.array([vx, vy]) - ego_velocity[i] / config.velocity_scale
-            velocities.append(relative)
+            reach = config.car_cells if k == 0 else 0
+            for r in range(max(row - reach, 0), min(row + reach, h - 1) + 1):
+                for c in range(max(col - reach, 0), min(col + reach, w - 1) + 1):
+                    offset = (x / s - c, y / s - r)
+                    distance = offset[0] ** 2 + offset[1] ** 2
+                    centre = (r, c) == (row, col)
+                    known = cells.get((k, r, c))
+                    if known is None or (centre, -distance) > (known[5], -known[6]):
+                        cells[(k, r, c)] = ((i, r, c), k, offset, relative, user, centre, distance)
+            user += 1
+        entries += list(cells.values())
     return {
         "heatmap": heatmap,
-        "index": np.asarray(index, np.int64).reshape(-1, 3),
-        "kind": np.asarray(kinds, np.int64),
-        "offset": np.asarray(offsets, np.float32).reshape(-1, 2),
-        "velocity": np.asarray(velocities, np.float32).reshape(-1, 2),
+        "index": np.asarray([e[0] for e in entries], np.int64).reshape(-1, 3),
+        "kind": np.asarray([e[1] for e in entries], np.int64),
+        "offset": np.asarray([e[2] for e in entries], np.float32).reshape(-1, 2),
+        "velocity": np.asarray([e[3] for e in entries], np.float32).reshape(-1, 2),
+        "centre": np.asarray([e[5] for e in entries], bool),
+        "weight": _per_user_weights([e[4] for e in entries]),
     }
+
+
+def _per_user_weights(users: list[int]) -> np.ndarray:
+    """1 / (the cells of its road user) per entry: every road user weighs the same in the
+    regression losses, whichever number of cells it is trained on."""
+    ids = np.asarray(users, np.int64)
+    if len(ids) == 0:
+        return np.zeros(0, np.float32)
+    _, inverse, counts = np.unique(ids, return_inverse=True, return_counts=True)
+    return (1.0 / counts[inverse]).astype(np.float32)
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -292,10 +322,15 @@ def perception_loss(
     if len(target["index"]):
         i, row, col = target["index"].unbind(1)
         predicted = regression[i, :, row, col]
-        loss_offset = F.l1_loss(predicted[:, :2], target["offset"])
+        weight = target["weight"][:, None] / target["weight"].sum()  # each road user alike
+
+        def l1(value: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+            return ((value - goal).abs() * weight).sum() / value.shape[1]
+
+        loss_offset = l1(predicted[:, :2], target["offset"])
         scaled_ego = ego_velocity / model.config.velocity_scale
         absolute = predicted[:, 2:] + ego[i]
-        loss_velocity = F.l1_loss(absolute, target["velocity"] + scaled_ego[i])
+        loss_velocity = l1(absolute, target["velocity"] + scaled_ego[i])
         loss = loss + loss_offset + loss_velocity
         terms.update(offset=loss_offset.item(), velocity=loss_velocity.item())
     loss_ego = F.l1_loss(ego, ego_velocity / model.config.velocity_scale)
@@ -391,7 +426,7 @@ class Tracker:
         gate: float = 2.0,
         position_noise: float = 0.3,
         velocity_noise: float = 1.5,
-        acceleration_noise: float = 2.0,
+        acceleration_noise: float = 1.0,
     ) -> None:
         self.config, self.interval, self.gate = config, interval, gate
         dt = interval

@@ -33,10 +33,16 @@ def test_targets_decode_back_to_the_exact_rows(scenario):
     target = targets(objects, velocity, config)
     heatmap = np.full(target["heatmap"].shape, -10.0, np.float32)
     regression = np.zeros((len(objects), 4, *config.grid), np.float32)
-    for (i, row, col), kind, offset, v in zip(
-        target["index"], target["kind"], target["offset"], target["velocity"], strict=True
+    for (i, row, col), kind, offset, v, centre in zip(
+        target["index"],
+        target["kind"],
+        target["offset"],
+        target["velocity"],
+        target["centre"],
+        strict=True,
     ):
-        heatmap[i, kind, row, col] = 10.0
+        if centre:
+            heatmap[i, kind, row, col] = 10.0
         regression[i, :2, row, col] = offset
         regression[i, 2:, row, col] = v
     found = decode(
@@ -146,6 +152,37 @@ def test_evaluate_records_the_learned_perception(overtake_perception, tmp_path):
                 perception="oracle",
             )
         )
+
+
+def test_a_peak_a_cell_off_a_cars_centre_decodes_to_the_centre():
+    """The regression targets of the cells around a car's centre point at the centre: a heatmap
+    peak on any of them decodes to the exact row; each car weighs one in the loss."""
+    frames = drive_frames("overtake", [7], [1.0], [False], [0.0], progress=False)
+    config = perception_config("overtake")
+    objects, velocity = frames.objects[::10], frames.ego_velocity[::10]
+    target = targets(objects, velocity, config)
+    cars = (target["kind"] == 0) & ~target["centre"]
+    assert cars.sum() > 20
+    regression = np.zeros((len(objects), 4, *config.grid), np.float32)
+    for (i, row, col), offset, v in zip(
+        target["index"], target["offset"], target["velocity"], strict=True
+    ):
+        regression[i, :2, row, col], regression[i, 2:, row, col] = offset, v
+    for n in np.flatnonzero(cars)[:20]:
+        i, row, col = target["index"][n]
+        heatmap = np.full((1, 2, *config.grid), -10.0, np.float32)
+        heatmap[0, 0, row, col] = 10.0
+        found = decode(
+            torch.from_numpy(heatmap),
+            torch.from_numpy(regression[i : i + 1]),
+            torch.from_numpy(velocity[i : i + 1] / config.velocity_scale),
+            config,
+        ).numpy()[0]
+        truth = objects[i][objects[i][:, 4] == 0]
+        assert np.abs(truth[:, :4] - found[0, :4]).sum(axis=1).min() < 1e-4
+    per_car = np.zeros(len(objects))
+    np.add.at(per_car, target["index"][:, 0], target["weight"] * (target["kind"] == 0))
+    np.testing.assert_allclose(per_car, (objects[:, :, 4] == 0).sum(axis=1), rtol=1e-5)
 
 
 def test_the_tracker_smooths_noisy_velocities_over_an_episode():
