@@ -19,8 +19,10 @@ for a CPU:
   (each road user weighs the same in the loss);
 - the ego's own velocity (the frames are world-aligned, so the ego's heading turns it) comes from
   the features at the ego's cells and its odometer speed, and is added to every relative velocity;
-- decoding keeps each heatmap's local maxima above ``threshold``, merges those of a kind within
-  ``MERGE_RADIUS_M``, and gives the nearest in the ``(rows, 5)`` layout of
+- decoding keeps each heatmap's local maxima above ``threshold``, takes a car's centre and
+  velocity as the score-weighted mean of what the cells around its peak regress (their votes),
+  merges detections of a kind within ``MERGE_RADIUS_M``, and gives the nearest in the
+  ``(rows, 5)`` layout of
   ``observation["objects"]``; ``Tracker`` then smooths the velocities over an episode.
 
 A road user whose centre lies outside the frame (a car half in view) is assigned the border cell
@@ -210,6 +212,10 @@ def decode(
     kind, cell = flat // (h * w), flat % (h * w)
     row, col = cell // w, cell % w
     values = regression.reshape(b, 4, h * w).gather(2, cell[:, None].expand(b, 4, -1))
+    if config.car_cells > 0:  # a car's centre and velocity: its cells' votes, by their scores
+        votes = _car_votes(score[:, :1], regression, config.car_cells)
+        voted = votes.reshape(b, 4, h * w).gather(2, cell[:, None].expand(b, 4, -1))
+        values = torch.where((kind == 0)[:, None], voted, values)
     s, (ex, ey) = config.stride, config.ego_pixel
     metres = config.scaling * config.position_scale
     dx = ((col + values[:, 0]) * s - ex) / metres
@@ -234,6 +240,23 @@ def decode(
         empty[:, :, 4] = -1.0
         found = torch.cat([found, empty], dim=1)
     return found.float()
+
+
+def _car_votes(score: torch.Tensor, regression: torch.Tensor, reach: int) -> torch.Tensor:
+    """Per cell, the mean of the car centres (as offsets from that cell) and velocities that
+    the cells within ``reach`` of it regress, weighted by their car scores ``(B, 1, h, w)``:
+    the cells around a car's centre are trained to point at it (:func:`targets`), and their
+    mean is less noisy than one cell's estimate."""
+    h, w = regression.shape[-2:]
+    rows = torch.arange(h, dtype=regression.dtype).view(1, h, 1).expand(1, h, w)
+    cols = torch.arange(w, dtype=regression.dtype).view(1, 1, w).expand(1, h, w)
+    grid = torch.cat([cols, rows])[None]  # (1, 2, h, w): x then y, as the offsets
+    estimates = torch.cat([regression[:, :2] + grid, regression[:, 2:]], dim=1)
+    size = 2 * reach + 1
+    total = F.avg_pool2d(score * estimates, size, stride=1, padding=reach)
+    weight = F.avg_pool2d(score, size, stride=1, padding=reach).clamp(min=1e-6)
+    voted = total / weight
+    return torch.cat([voted[:, :2] - grid, voted[:, 2:]], dim=1)
 
 
 def targets(

@@ -170,7 +170,7 @@ def test_a_peak_a_cell_off_a_cars_centre_decodes_to_the_centre():
         regression[i, :2, row, col], regression[i, 2:, row, col] = offset, v
     for n in np.flatnonzero(cars)[:20]:
         i, row, col = target["index"][n]
-        heatmap = np.full((1, 2, *config.grid), -10.0, np.float32)
+        heatmap = np.full((1, 2, *config.grid), -30.0, np.float32)
         heatmap[0, 0, row, col] = 10.0
         found = decode(
             torch.from_numpy(heatmap),
