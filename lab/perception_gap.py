@@ -14,6 +14,9 @@ are matched to the simulator's exact rows of the same kind (nearest pairs within
   position errors;
 - ``velocity``: the exact rows, the matched ones with the detector's velocities - only its
   velocity errors;
+- ``settled``: as ``velocity``, but the road users the list has shown for fewer than two steps
+  keep their exact velocities - how much of the velocities' cost is the first steps in view,
+  where the older frame holds no motion of a road user;
 - ``drawn``: the exact rows of the road users the frame draws at least one pixel of
   (``DrivingScenario.drawn_road_users``) - a perfect detector's, the camera's information bound.
 
@@ -44,7 +47,9 @@ from policies.perception import Tracker, load_perception
 from scenarios.base import STATE_FIELDS
 from scenarios.state import FrameStacker, object_state
 
-MODES = ("exact", "learned", "missed", "false", "position", "velocity", "drawn")
+MODES = ("exact", "learned", "missed", "false", "position", "velocity", "settled", "drawn")
+SETTLED_STEPS = 2
+"""Steps in view after which ``settled`` gives a road user the detector's velocity."""
 
 
 @dataclass
@@ -71,14 +76,24 @@ class BlendedAgent:
 
     def __init__(self, actor, perception, mode: str, radius: float = 2.0, env=None) -> None:
         self.actor, self.perception, self.mode, self.radius = actor, perception, mode, radius
-        self.env = env  # the scenario, for ``drawn``
+        self.env = env  # the scenario, for ``drawn`` and ``settled``
         self.frames = FrameStacker()
         self.tracker = Tracker(perception.config)
+        self.ages: dict[int, int] = {}
         self.scales = (perception.config.position_scale, perception.config.velocity_scale)
 
     def reset(self) -> None:
         self.frames = FrameStacker()
         self.tracker.reset()
+        self.ages: dict[int, int] = {}
+
+    def _steps_in_view(self, rows: int) -> np.ndarray:
+        """Per exact row, the steps the list has shown its road user before this one."""
+        users = self.env.unwrapped._shown_road_users()[:rows]
+        self.ages = {id(user): self.ages.get(id(user), -1) + 1 for user in users}
+        ages = np.full(rows, SETTLED_STEPS)
+        ages[: len(users)] = [self.ages[id(user)] for user in users]
+        return ages
 
     def rows(self, truth: np.ndarray, found: np.ndarray) -> np.ndarray:
         if self.mode == "exact":
@@ -86,9 +101,13 @@ class BlendedAgent:
         if self.mode == "learned":
             return found
         p, v = self.scales
+        settled = (
+            self._steps_in_view(len(truth)) >= SETTLED_STEPS if self.mode == "settled" else None
+        )
         out, extra = [], []
         for kind in (0.0, 1.0):
             t, f = truth[truth[:, 4] == kind], found[found[:, 4] == kind]
+            own = settled[truth[:, 4] == kind] if settled is not None else None
             pairs = match(t * [p, p, v, v, 1], f * [p, p, v, v, 1], self.radius)
             matched_t = {i: j for i, j, _ in pairs}
             matched_f = set(matched_t.values())
@@ -100,7 +119,7 @@ class BlendedAgent:
                 row = row.copy()
                 if self.mode == "position":
                     row[:2] = f[matched_t[i], :2]
-                elif self.mode == "velocity":
+                elif self.mode == "velocity" or (self.mode == "settled" and own[i]):
                     row[2:4] = f[matched_t[i], 2:4]
                 out.append(row)
             if self.mode == "false":

@@ -21,6 +21,7 @@ from policies.config import PolicyConfig
 from policies.networks import make_actor
 from policies.perception import Tracker, decode, load_perception, targets
 from scenarios import ENV_IDS
+from scenarios.base import STATE_FIELDS
 
 
 @pytest.mark.parametrize("scenario", ["overtake", "left_turn"])
@@ -255,3 +256,32 @@ def test_the_protocol_frame_draws_every_listed_road_user(scenario):
             break
     env.close()
     assert reaching > 0, "no road user reached out of the blind spot: the test saw no edge"
+
+
+def test_the_settled_breakdown_keeps_exact_velocities_for_a_road_users_first_two_steps(
+    overtake_perception,
+):
+    """``lab.perception_gap``'s ``settled`` mode: the exact rows, the detector's velocities only
+    for road users the list has shown for two steps or more (``velocity`` gives them to all)."""
+    from lab.perception_gap import BlendedAgent
+
+    env = gym.make(ENV_IDS["overtake"], density=1.0, blind_spot=TEST_BLIND_SPOT)
+    perception = load_perception(overtake_perception[0])
+    agents = {m: BlendedAgent(None, perception, m, env=env) for m in ("settled", "velocity")}
+    for agent in agents.values():
+        agent.reset()
+    observation, _ = env.reset(seed=2)
+    differed = 0
+    for step in range(6):
+        truth = observation["objects"]
+        state = agents["velocity"].frames(observation["image"])
+        speed = float(observation["state"][STATE_FIELDS.index("speed")])
+        found = perception.detect_numpy(state, speed)[0]
+        settled = agents["settled"].rows(truth, found)
+        velocity = agents["velocity"].rows(truth, found)
+        np.testing.assert_array_equal(settled[:, :2], truth[:, :2])
+        np.testing.assert_array_equal(settled, truth if step < 2 else velocity)
+        differed += step >= 2 and bool((velocity != truth).any())
+        observation, *_ = env.step(np.zeros(1, np.float32))
+    env.close()
+    assert differed > 0, "the detector's velocities never differed from the list's"
