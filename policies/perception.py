@@ -213,8 +213,7 @@ def decode(
     row, col = cell // w, cell % w
     values = regression.reshape(b, 4, h * w).gather(2, cell[:, None].expand(b, 4, -1))
     if config.car_cells > 0:  # a car's centre and velocity: its cells' votes, by their scores
-        votes = _car_votes(score[:, :1], regression, config.car_cells)
-        voted = votes.reshape(b, 4, h * w).gather(2, cell[:, None].expand(b, 4, -1))
+        voted = _car_votes(score[:, 0], regression, row, col, config.car_cells)
         values = torch.where((kind == 0)[:, None], voted, values)
     s, (ex, ey) = config.stride, config.ego_pixel
     metres = config.scaling * config.position_scale
@@ -242,21 +241,28 @@ def decode(
     return found.float()
 
 
-def _car_votes(score: torch.Tensor, regression: torch.Tensor, reach: int) -> torch.Tensor:
-    """Per cell, the mean of the car centres (as offsets from that cell) and velocities that
-    the cells within ``reach`` of it regress, weighted by their car scores ``(B, 1, h, w)``:
-    the cells around a car's centre are trained to point at it (:func:`targets`), and their
-    mean is less noisy than one cell's estimate."""
-    h, w = regression.shape[-2:]
-    rows = torch.arange(h, dtype=regression.dtype).view(1, h, 1).expand(1, h, w)
-    cols = torch.arange(w, dtype=regression.dtype).view(1, 1, w).expand(1, h, w)
-    grid = torch.cat([cols, rows])[None]  # (1, 2, h, w): x then y, as the offsets
-    estimates = torch.cat([regression[:, :2] + grid, regression[:, 2:]], dim=1)
-    size = 2 * reach + 1
-    total = F.avg_pool2d(score * estimates, size, stride=1, padding=reach)
-    weight = F.avg_pool2d(score, size, stride=1, padding=reach).clamp(min=1e-6)
-    voted = total / weight
-    return torch.cat([voted[:, :2] - grid, voted[:, 2:]], dim=1)
+def _car_votes(
+    score: torch.Tensor, regression: torch.Tensor, row: torch.Tensor, col: torch.Tensor, reach: int
+) -> torch.Tensor:
+    """At each candidate cell ``(row, col)`` ``(B, n)``: the mean of the car centres (as offsets
+    from that cell) and velocities that the cells within ``reach`` of it regress, weighted by
+    their car scores ``(B, h, w)``; ``(B, 4, n)`` like the regression gathered at the cell. The
+    cells around a car's centre are trained to point at it (:func:`targets`), and their mean is
+    less noisy than one cell's estimate."""
+    b, h, w = score.shape
+    steps = torch.arange(-reach, reach + 1)
+    dr, dc = (t.reshape(1, 1, -1) for t in torch.meshgrid(steps, steps, indexing="ij"))
+    rows, cols = row[:, :, None] + dr, col[:, :, None] + dc  # (B, n, k)
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    cells = (rows.clamp(0, h - 1) * w + cols.clamp(0, w - 1)).reshape(b, -1)
+    weight = score.reshape(b, -1).gather(1, cells).reshape(rows.shape) * inside
+    votes = regression.reshape(b, 4, -1).gather(2, cells[:, None].expand(b, 4, -1))
+    votes = votes.reshape(b, 4, *rows.shape[1:])  # (B, 4, n, k)
+    # a neighbour's centre offset, moved to the candidate's cell
+    shift = torch.stack([dc.expand_as(rows), dr.expand_as(rows)], dim=1).to(votes.dtype)
+    votes = torch.cat([votes[:, :2] + shift, votes[:, 2:]], dim=1)
+    total = weight[:, None].clamp(min=0)
+    return (votes * total).sum(-1) / total.sum(-1).clamp(min=1e-6)
 
 
 def targets(
