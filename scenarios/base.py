@@ -400,10 +400,17 @@ class DrivingScenario(AbstractEnv):
 
     def _render_shown_road_users(self) -> np.ndarray:
         """The frame with only the ego and the road users :meth:`camera_shows` on the road."""
-        shown = {id(user) for user in self._other_road_users() if self.camera_shows(user)}
+        return self._render_with(
+            [user for user in self._other_road_users() if self.camera_shows(user)]
+        )
+
+    def _render_with(self, road_users: list) -> np.ndarray:
+        """The frame with only the ego and ``road_users`` on the road (drawn in the road's
+        order); the road's lists are restored after."""
+        kept = {id(user) for user in road_users}
         vehicles, objects = self.road.vehicles, self.road.objects
-        self.road.vehicles = [v for v in vehicles if v is self.vehicle or id(v) in shown]
-        self.road.objects = [o for o in objects if id(o) in shown]
+        self.road.vehicles = [v for v in vehicles if v is self.vehicle or id(v) in kept]
+        self.road.objects = [o for o in objects if id(o) in kept]
         try:
             return self._render_camera()
         finally:
@@ -463,12 +470,7 @@ class DrivingScenario(AbstractEnv):
         camera's information bound, ``lab.perception_gap``'s ``drawn`` mode). Renders the
         frame's road layer again: a diagnostic's cost, not a step's."""
         self._place_camera()
-        vehicles, objects = self.road.vehicles, self.road.objects
-        self.road.vehicles, self.road.objects = [self.vehicle], []
-        try:
-            road_only = self._render_camera()
-        finally:
-            self.road.vehicles, self.road.objects = vehicles, objects
+        road_only = self._render_with([])
         drawn = (np.asarray(image) != road_only).any(axis=-1)
         if self.blind_spot and self.blind_spot != "road_users":
             x0, y0, x1, y1 = self._blind_spot_pixels()
