@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from evaluation.perception_eval import match
+from pipeline.cli import one_line_errors
 from pipeline.policy_eval import drive_unguided, metrics
 from pipeline.protocol import (
     TEST_BLIND_SPOT,
@@ -185,6 +186,7 @@ def perception_gap(config: GapConfig) -> dict:
     return result
 
 
+@one_line_errors
 def main() -> None:
     perception_gap(draccus.parse(config_class=GapConfig))
 
