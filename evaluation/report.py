@@ -118,6 +118,26 @@ class Run:
     """A behaviour-cloned policy's held-out variance explained (its ``eval.json``)."""
 
 
+CAMERA = "-camera"
+"""The suffix of a row trained on the perception model's road users (``--perception=learned``)
+rather than the simulator's list: ``pta-rlhg-camera`` is PTA-RLHG fine-tuned from the camera,
+a row of its own beside the list-trained ``pta-rlhg`` (which is also tested from the camera)."""
+
+
+def row_of(method: str, perception: str | None) -> str:
+    """A run's Table II row: its method, with :data:`CAMERA` where it trained from the camera."""
+    return method + CAMERA if perception == "learned" else method
+
+
+def display_name(row: str) -> str:
+    """A row's name in tables and figures: the paper's name of its method, and where it trained
+    from the camera, ``(trained from the camera)``."""
+    if row.endswith(CAMERA):
+        method = row[: -len(CAMERA)]
+        return f"{PAPER_NAMES.get(method, method)} (trained from the camera)"
+    return PAPER_NAMES.get(row, row)
+
+
 def discover(root: Path) -> list[Run]:
     runs: dict[Path, Run] = {}
     for path in sorted(root.rglob("run.json")):
@@ -130,7 +150,7 @@ def discover(root: Path) -> list[Run]:
         runs[path.parent.resolve()] = Run(
             path.parent,
             info["scenario"],
-            info["method"],
+            row_of(info["method"], info.get("perception")),
             int(info["seed"]),
             info.get("guide", "none"),
             bool(info.get("surrogate", False)),
@@ -150,6 +170,7 @@ def discover(root: Path) -> list[Run]:
         summary_path = folder / "eval.json"
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
         method = "bc" if policy["kind"] in BASELINE_KINDS else "tebc"
+        method = row_of(method, summary.get("perception"))
         runs[folder.resolve()] = Run(
             folder,
             policy["scenario"],
@@ -323,7 +344,7 @@ def table_markdown(table: dict) -> str:
                 _interval(cell["success_rate"]),
                 f"{cell['distance_mean']:.1f} ± {cell['distance_std']:.1f}",
             ]
-        lines.append(f"| {PAPER_NAMES.get(method, method)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {display_name(method)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -337,7 +358,7 @@ def units_markdown(table: dict) -> str:
             rates = {key: ", ".join(f"{u[key]:.1f}" for u in cell["run_units"])
                      for key in ("success_rate", "collision_rate")}  # fmt: skip
             lines.append(
-                f"| {PAPER_NAMES.get(method, method)} | {scenario} | {cell['runs']} | "
+                f"| {display_name(method)} | {scenario} | {cell['runs']} | "
                 f"{cell['episodes']} | {rates['success_rate']} | {rates['collision_rate']} |"
             )
     return "\n".join(lines)
@@ -391,7 +412,7 @@ def ordering(table: dict) -> list[dict]:
 
 def _pair_text(pair: dict) -> str:
     """``A - B: +d ± h`` and what it means (within noise, one run, the paper's own verdict)."""
-    names = [PAPER_NAMES.get(m, m) for m in (pair["method"], pair["other"])]
+    names = [display_name(m) for m in (pair["method"], pair["other"])]
     text = f"{names[0]} - {names[1]}: {pair['difference']:+.1f}"
     if pair["ci95"] is None:
         single = " and ".join(n for n, runs in zip(names, pair["runs"], strict=True) if runs < 2)
@@ -431,7 +452,7 @@ def tests_markdown(
                 continue
             pooled = test["pooled"]
             lines.append(
-                f"| {PAPER_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
+                f"| {display_name(run.method)} | {run.scenario} | {run.seed} | "
                 f"{pooled['episodes']} | {100 * pooled['success_rate']:.1f} | "
                 f"{100 * pooled['collision_rate']:.1f} | {100 * pooled['route_off_rate']:.1f} | "
                 f"{'-' if run.held_out_explained is None else f'{run.held_out_explained:.3f}'} |"
@@ -569,7 +590,7 @@ def _training_curves(scenario, here, by_method, out: Path, config: ReportConfig)
         for method in _ordered(by_method):
             mean, std = _series(by_method[method], key, config.smooth)
             x = np.arange(len(mean))
-            ax.plot(x, mean, label=PAPER_NAMES.get(method, method))
+            ax.plot(x, mean, label=display_name(method))
             ax.fill_between(x, mean - std, mean + std, alpha=0.2)
         tail = _unguided_from(here)
         if tail is not None:
@@ -598,12 +619,12 @@ def _final_episodes(scenario, by_method, out: Path, config: ReportConfig) -> str
 
     rewards = [pooled(m, "return") for m in methods]
     box.boxplot(rewards)
-    box.set_xticks(range(1, len(methods) + 1), [PAPER_NAMES.get(m, m) for m in methods])
+    box.set_xticks(range(1, len(methods) + 1), [display_name(m) for m in methods])
     box.set(ylabel="episode reward", title="final episodes: reward")
     distances = [np.mean(pooled(m, "distance")) for m in methods]
     spread = [np.std(pooled(m, "distance")) for m in methods]
     bars.bar(range(len(methods)), distances, yerr=spread, capsize=3)
-    bars.set_xticks(range(len(methods)), [PAPER_NAMES.get(m, m) for m in methods])
+    bars.set_xticks(range(len(methods)), [display_name(m) for m in methods])
     bars.set(ylabel="distance (m)", title="final episodes: distance")
     for ax in (box, bars):
         ax.tick_params(axis="x", labelrotation=45, labelsize=7)
@@ -621,7 +642,7 @@ def _intervention_curve(scenario, by_method, out: Path, config: ReportConfig) ->
     for method in guided:
         mean, std = _series(by_method[method], "interventions", config.smooth, guided_only=True)
         x = np.arange(len(mean))
-        ax.plot(x, mean, label=PAPER_NAMES.get(method, method))
+        ax.plot(x, mean, label=display_name(method))
         ax.fill_between(x, mean - std, mean + std, alpha=0.2)
     names = [
         _finish(
@@ -649,7 +670,7 @@ def _probe_curve(scenario, by_method, methods: list[str], out: Path) -> str:
         values = np.array([c[:length] for c in curves])
         x = [r["run_episode"] for r in by_method[method][0].probe[:length]]
         mean, std = values.mean(axis=0), values.std(axis=0)
-        ax.plot(x, mean, marker="o", label=PAPER_NAMES.get(method, method))
+        ax.plot(x, mean, marker="o", label=display_name(method))
         ax.fill_between(x, mean - std, mean + std, alpha=0.2)
     episodes = by_method[methods[0]][0].probe[0]["episodes"]
     ax.set_ylim(bottom=0)
@@ -681,7 +702,7 @@ def _smoothness_histogram(scenario, tested: list[Run], out: Path, protocol: str)
             bins=20,
             histtype="step",
             density=True,
-            label=PAPER_NAMES.get(method, method),
+            label=display_name(method),
         )
     axis = "lateral" if scenario == "overtake" else "longitudinal"
     return _finish(
@@ -758,7 +779,7 @@ def table_section(
                   f"(`make evaluate PROTOCOL={protocol}`).", ""]  # fmt: skip
     beyond = [m for m in BEYOND_PAPER if any(m in table for table in tables.values())]
     if beyond:
-        names = ", ".join(PAPER_NAMES.get(m, m) for m in beyond)
+        names = ", ".join(display_name(m) for m in beyond)
         lines += [f"Beyond the paper, below its rows: {names} (a reference method, not the "
                   "paper's: `pipeline.recipes.BEYOND_PAPER`); the ordering check and the paper's "
                   "table leave it out.", ""]  # fmt: skip
@@ -848,13 +869,13 @@ def report(config: ReportConfig) -> Path:
             final = _final(run, "return", config.final_episodes)
             success = np.mean([e["success"] == "True" for e in run.episodes[-len(final) :]])
             lines.append(
-                f"| {PAPER_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
+                f"| {display_name(run.method)} | {run.scenario} | {run.seed} | "
                 f"{len(run.episodes)} | {guide} | {np.mean(final):.2f} (last {len(final)}) | "
                 f"{success:.0%} |"
             )
         else:
             lines.append(
-                f"| {PAPER_NAMES.get(run.method, run.method)} | {run.scenario} | {run.seed} | "
+                f"| {display_name(run.method)} | {run.scenario} | {run.seed} | "
                 "behaviour cloning | demonstrations | - | - |"
             )
     for scenario, names in made.items():

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import draccus
 
-from evaluation.report import LEARNED, ReportConfig, report, table_markdown
+from evaluation.report import LEARNED, ReportConfig, report, row_of, table_markdown
 from pipeline.cli import one_line_errors
 from pipeline.perception import PERCEPTION_MODES
 from pipeline.protocol import TEST_BLIND_SPOT
@@ -87,6 +87,11 @@ class Profile:
     """Where the object-level policies' road users come from in training (behaviour cloning,
     fine-tuning, the probe): exact (the simulator's list) or learned (the study's perception
     model on the camera's frames)."""
+    camera_runs: bool = False
+    """Also fine-tune every RL run from the camera (``--perception=learned``, from the same
+    start), in ``<method>-camera-s<seed>``, tested from the camera: a row of its own beside the
+    list-trained run's test from the camera (RL on the detector's rows learns to drive with its
+    errors; cloning on them did not, docs/experiments.md 2026-12-24)."""
     tests: tuple[str, ...] = ("exact",)
     """The perceptions every policy is tested under (the protocol's blind spot): exact, and
     learned (the perception model, in ``<run>/test-learned/``). Learned in either brings the
@@ -100,7 +105,14 @@ class Profile:
 
     @property
     def learns_perception(self) -> bool:
-        return "learned" in (self.perception, *self.tests)
+        return "learned" in (self.perception, *self.tests) or self.camera_runs
+
+    @property
+    def finetune_perceptions(self) -> tuple[str, ...]:
+        """The perceptions each RL run is fine-tuned under: the profile's, and learned with
+        ``camera_runs``."""
+        extra = ("learned",) if self.camera_runs and self.perception != "learned" else ()
+        return (self.perception, *extra)
 
 
 PROFILES = {
@@ -110,7 +122,8 @@ PROFILES = {
     "demo": Profile(episodes=150, seeds=(0,), test_episodes=50, test_seeds=3,
                     scenarios=("overtake",), methods=("pta-rlhg",), baselines=("tebc",),
                     probe_episodes={"overtake": 120, "left_turn": 20}, bc_threads=2,
-                    finetune_threads={"left_turn": 2}, tests=("exact", "learned")),
+                    finetune_threads={"left_turn": 2}, tests=("exact", "learned"),
+                    camera_runs=True),
 }  # fmt: skip
 """Three budgets over the same recipes. ``paper``: the paper's 500 episodes per run. ``quick``:
 every method and seed on this 2-core machine. Both run every method of ``METHODS`` where its
@@ -118,7 +131,8 @@ scenario's recipe has it: the paper's on both scenarios, the ``dagger`` referenc
 the paper) on the left turn only. ``demo``: the end-to-end pipeline on Overtake
 (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn), PTA-RLHG and TEBC only, one
 fine-tuning seed, tested on the 150 episodes of three evaluation seeds, from the simulator's
-object list and from the camera through the perception stage's model."""
+object list and from the camera through the perception stage's model, and PTA-RLHG fine-tuned
+from the camera besides (``camera_runs``)."""
 
 
 @dataclass
@@ -160,6 +174,8 @@ class StudyConfig:
     tests: list[str] | None = None
     """The perceptions every policy is tested under, of exact and learned (default - the
     profile's)."""
+    camera_runs: bool | None = None
+    """Also fine-tune every RL run from the camera (default - the profile's; demo: true)."""
     cpus: int | None = None
     """CPUs of the local Ray (default - all); ignored when RAY_ADDRESS names a cluster."""
     device: str = "auto"
@@ -210,6 +226,7 @@ def resolve(config: StudyConfig) -> tuple[Profile, Path, Path]:
         "refits": config.refits,
         "perception": config.perception,
         "tests": config.tests,
+        "camera_runs": config.camera_runs,
     }
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     profile = replace(profile, **{k: v for k, v in given.items() if v is not None})
@@ -273,7 +290,8 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
             for name in sorted(bc_needed)
         ]
         tested = [
-            (f"{scenario}/{name}", root / scenario / name, None) for name in profile.baselines
+            (f"{scenario}/{name}", root / scenario / name, None, profile.tests)
+            for name in profile.baselines
         ]
         for method in methods:
             bc = METHODS[method].init  # a tested start: its trial name and folder
@@ -281,13 +299,19 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
             for seed in profile.seeds:
                 trial = _rl_trial(profile, scenario, method, seed, root, datasets, device)
                 trials.append(trial)
-                tested.append((trial.name, trial.folder, start))
+                tested.append((trial.name, trial.folder, start, profile.tests))
                 if METHODS[method].guidance and profile.probes(scenario):
                     trials.append(_probe_trial(profile, scenario, trial, device))
+                for perception in profile.finetune_perceptions[1:]:  # from the camera
+                    trial = _rl_trial(
+                        profile, scenario, method, seed, root, datasets, device, perception
+                    )
+                    trials.append(trial)
+                    tested.append((trial.name, trial.folder, None, (perception,)))
         trials += [
             trial
-            for name, folder, start in tested
-            for trial in _test_trials(profile, name, folder, device, start)
+            for name, folder, start, tests in tested
+            for trial in _test_trials(profile, name, folder, device, start, tests)
         ]
     return trials
 
@@ -327,12 +351,15 @@ def _perception_trial(scenario: str, root: Path, device: str) -> Trial:
     return Trial(f"{scenario}/perception", folder, command, cpus=2)
 
 
-def _perception_args(profile: Profile, scenario: str, root: Path) -> tuple[list[str], list[str]]:
-    """A training stage's perception options and the trial they need: the study's model is
-    bundled into every checkpoint, and read where the profile trains on it."""
+def _perception_args(
+    profile: Profile, scenario: str, root: Path, perception: str | None = None
+) -> tuple[list[str], list[str]]:
+    """A training stage's perception options (``perception``, default the profile's) and the
+    trial they need: the study's model is bundled into every checkpoint, and read where the
+    stage trains on it."""
     if not profile.learns_perception:
         return [], []
-    args = [f"--perception={profile.perception}",
+    args = [f"--perception={perception or profile.perception}",
             f"--perception_model={root / scenario / 'perception'}"]  # fmt: skip
     return args, [f"{scenario}/perception"]
 
@@ -361,14 +388,18 @@ def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Tria
     )
 
 
-def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
-    folder = root / scenario / f"{method}-s{seed}"
+def _rl_trial(profile, scenario, method, seed, root, datasets, device, perception=None) -> Trial:
+    """A fine-tuning run, under ``perception`` (default - the profile's): one trained from the
+    camera is the ``<method>-camera`` row (``report.row_of``)."""
+    perception = perception or profile.perception
+    run = f"{row_of(method, perception)}-s{seed}"
+    folder = root / scenario / run
     threads = profile.finetune_threads.get(scenario, 1)
     command = PYTHON + [
         "pipeline.finetune",
         f"--scenario={scenario}",
         f"--method={method}",
-        f"--dataset={datasets / f'{scenario}-{method}-s{seed}'}",
+        f"--dataset={datasets / f'{scenario}-{run}'}",
         f"--demonstrations={datasets / f'{scenario}-demos'}",
         f"--episodes={profile.episodes}",
         f"--seed={seed}",
@@ -379,14 +410,14 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device) -> Trial:
     guidance = recipe(scenario).guidance(method)
     if guidance is not None and guidance.refits and profile.refits is not None:
         command.append(f"--refit.rounds={profile.refits}")
-    args, perception_needs = _perception_args(profile, scenario, root)
+    args, perception_needs = _perception_args(profile, scenario, root, perception)
     command += args
     needs = [f"{scenario}/record", *perception_needs]
     start = METHODS[method].init
     if start is not None:
         command.append(f"--init={root / scenario / start}")
         needs.append(f"{scenario}/{start}")
-    name = f"{scenario}/{method}-s{seed}"
+    name = f"{scenario}/{run}"
     return Trial(name, folder, command, needs, resumable=True, cpus=threads)
 
 
@@ -405,13 +436,19 @@ def _probe_trial(profile: Profile, scenario: str, run: Trial, device: str) -> Tr
 
 
 def _test_trials(
-    profile: Profile, name: str, folder: Path, device: str, start: tuple[str, Path] | None = None
+    profile: Profile,
+    name: str,
+    folder: Path,
+    device: str,
+    start: tuple[str, Path] | None = None,
+    perceptions: tuple[str, ...] | None = None,
 ) -> list[Trial]:
-    """The tests of the policy in ``folder`` (under each of the profile's perceptions, learned
-    with the model bundled in its checkpoint); a run pretrained from a tested baseline
-    (``start``: its trial name and folder) reuses its start's test where its actor never moved
-    (``evaluate --same_as``)."""
-    modes = [("test" if p == "exact" else f"test-{p}", TEST_BLIND_SPOT, p) for p in profile.tests]
+    """The tests of the policy in ``folder`` under each of ``perceptions`` (default - the
+    profile's tests; learned with the model bundled in its checkpoint); a run pretrained from a
+    tested baseline (``start``: its trial name and folder) reuses its start's test where its
+    actor never moved (``evaluate --same_as``)."""
+    perceptions = profile.tests if perceptions is None else perceptions
+    modes = [("test" if p == "exact" else f"test-{p}", TEST_BLIND_SPOT, p) for p in perceptions]
     modes += [(f"test-{m}", m, "exact") for m in profile.extra_blind_spots]
     trials = []
     for subfolder, mode, perception in modes:

@@ -812,6 +812,7 @@ def summarize(
         "scenario": config.scenario,
         "method": config.method,
         "seed": config.seed,
+        "perception": config.perception,
         "episodes": len(rows),
         "guide": "none" if guide is None else guide.kind,
         "surrogate": bool(guide is not None and guide.is_surrogate),

@@ -174,6 +174,7 @@ def pretrain(config: PretrainConfig) -> dict:
         "scenario": scenario,
         "policy": config.policy,
         "seed": config.seed,
+        "perception": config.perception,
         "dataset": str(root),
         "train_frames": frames,
         "speed_label_states": len(train) - frames,

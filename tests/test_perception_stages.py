@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from evaluation.evaluate import EvaluateConfig, evaluate
+from evaluation.report import discover, display_name
 from evaluation.intervention_probe import ProbeConfig, probe
 from evaluation.study import PROFILES, plan
 from pipeline.agent import PolicyAgent
@@ -117,6 +118,9 @@ def test_cloning_fine_tuning_and_the_probe_carry_the_perception_model(
     assert (run / "pretrained_model" / "perception" / "config.json").exists()
     curve = probe(ProbeConfig(run=str(run), episodes=1, out=str(tmp_path / "probe.json")))
     assert {point["perception"] for point in curve} == {"learned"}
+    rows = {run.folder.name: run.method for run in discover(tmp_path)}
+    assert rows["run"] == "pta-rlhg-camera" and rows["tebc"] == "tebc-camera", rows
+    assert display_name(rows["run"]) == "PTA-RLHG (trained from the camera)"
     with pytest.raises(ValueError, match="no policy gives one"):
         finetune(
             FinetuneConfig(
@@ -140,5 +144,10 @@ def test_the_demo_plans_the_perception_stage_and_tests_under_both(tmp_path):
     for name in ("overtake/tebc", "overtake/pta-rlhg-s0"):
         assert "--perception=exact" in trials[f"{name}/test"].command
         assert "--perception=learned" in trials[f"{name}/test-learned"].command
+    camera = trials["overtake/pta-rlhg-camera-s0"]
+    assert "--perception=learned" in camera.command and model in camera.command
+    assert f"--init={tmp_path / 'runs' / 'overtake' / 'tebc'}" in camera.command
+    tests = [name for name in trials if name.startswith("overtake/pta-rlhg-camera-s0/")]
+    assert tests == ["overtake/pta-rlhg-camera-s0/test-learned"], "tested from the camera only"
     quick = {t.name for t in plan(PROFILES["quick"], tmp_path / "q", tmp_path / "qd")}
     assert not any(name.endswith("perception") or "learned" in name for name in quick)
