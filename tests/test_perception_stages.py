@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from evaluation.evaluate import EvaluateConfig, evaluate
-from evaluation.report import discover, display_name
 from evaluation.intervention_probe import ProbeConfig, probe
+from evaluation.report import discover, display_name
 from evaluation.study import PROFILES, plan
 from pipeline.agent import PolicyAgent
 from pipeline.finetune import FinetuneConfig, finetune
