@@ -19,9 +19,11 @@ for a CPU:
   (each road user weighs the same in the loss);
 - the ego's own velocity (the frames are world-aligned, so the ego's heading turns it) comes from
   the features at the ego's cells and its odometer speed, and is added to every relative velocity;
-- decoding keeps each heatmap's local maxima above ``threshold``, takes a car's centre and
-  velocity as the score-weighted mean of what the cells around its peak regress (their votes),
-  merges detections of a kind within ``MERGE_RADIUS_M``, and gives the nearest in the
+- decoding keeps the car heatmap's local maxima above ``threshold`` and takes a car's centre and
+  velocity as the score-weighted mean of what the cells around its peak regress (their votes);
+  of pedestrians it keeps every cell above ``pedestrian_threshold`` (no local-maximum test: two
+  pedestrians walking a metre apart lie in adjacent cells, and one's peak hid the other's); it
+  merges detections of a kind within ``MERGE_RADIUS_M`` and gives the nearest in the
   ``(rows, 5)`` layout of
   ``observation["objects"]``; ``Tracker`` then smooths the velocities over an episode.
 
@@ -88,7 +90,10 @@ class PerceptionConfig:
     velocity_scale: float = 10.0
     """m/s per unit of the rows' ``vx, vy`` (and of the ego's speed input)."""
     threshold: float = 0.3
-    """Heatmap score above which a local maximum is a detection."""
+    """Car heatmap score above which a local maximum is a detection."""
+    pedestrian_threshold: float = 0.5
+    """Pedestrian heatmap score above which a cell is a detection: every such cell, not only
+    the local maxima (two pedestrians a metre apart lie in adjacent cells)."""
     sigma: float = 0.75
     """Std of the Gaussian around each centre cell in the training heatmap [cells]."""
     car_cells: int = 1
@@ -100,8 +105,9 @@ class PerceptionConfig:
             raise ValueError("width, height, channels and rows must be at least 1")
         if self.stride != 2:
             raise ValueError(f"the heads' cells are 2 pixels, got stride {self.stride}")
-        if not 0.0 < self.threshold < 1.0:
-            raise ValueError(f"threshold must be in (0, 1), got {self.threshold}")
+        for name in ("threshold", "pedestrian_threshold"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in (0, 1), got {getattr(self, name)}")
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -202,14 +208,18 @@ def decode(
     config: PerceptionConfig,
     candidates: int = 64,
 ) -> torch.Tensor:
-    """The model's outputs -> object rows ``(B, rows, 5)``: each heatmap's 3x3 local maxima
-    whose score passes ``threshold`` (at most the ``candidates`` best), merged within
+    """The model's outputs -> object rows ``(B, rows, 5)``: per kind, the cells that may hold a
+    centre (the car heatmap's 3x3 local maxima, every pedestrian cell) whose score passes the
+    kind's threshold (at most the ``candidates`` best of each kind), merged within
     ``MERGE_RADIUS_M``, the ``rows`` nearest to the ego, in one batched pass."""
     score = torch.sigmoid(heatmap)
-    peaks = score * (score == F.max_pool2d(score, 3, stride=1, padding=1))
+    local = score == F.max_pool2d(score, 3, stride=1, padding=1)
+    local[:, 1] = True  # pedestrians a metre apart lie in adjacent cells: merged below
+    peaks = score * local
     b, kinds, h, w = peaks.shape
-    best, flat = peaks.reshape(b, -1).topk(min(candidates, kinds * h * w), dim=1)
-    kind, cell = flat // (h * w), flat % (h * w)
+    best, cell = peaks.reshape(b, kinds, h * w).topk(min(candidates, h * w), dim=2)
+    kind = torch.arange(kinds).reshape(1, kinds, 1).expand_as(cell).reshape(b, -1)
+    best, cell = best.reshape(b, -1), cell.reshape(b, -1)  # each kind's best first
     row, col = cell // w, cell % w
     values = regression.reshape(b, 4, h * w).gather(2, cell[:, None].expand(b, 4, -1))
     if config.car_cells > 0:  # a car's centre and velocity: its cells' votes, by their scores
@@ -221,8 +231,9 @@ def decode(
     dy = ((row + values[:, 1]) * s - ey) / metres
     vx = values[:, 2] + ego_velocity[:, :1]
     vy = values[:, 3] + ego_velocity[:, 1:]
-    kept = best > config.threshold
-    # candidates come best first: drop one that a better one of its kind lies within reach of
+    kept = best > torch.tensor([config.threshold, config.pedestrian_threshold])[kind]
+    # each kind's candidates come best first: drop one that a better one of its kind lies
+    # within reach of
     gap = torch.hypot(dx[:, :, None] - dx[:, None, :], dy[:, :, None] - dy[:, None, :])
     radius = torch.tensor(MERGE_RADIUS_M)[kind] / config.position_scale
     better = torch.ones_like(gap, dtype=torch.bool).triu(1).transpose(1, 2)  # [i, j]: j before i

@@ -222,6 +222,34 @@ def test_decode_merges_peaks_that_point_at_one_car_but_keeps_pedestrians_apart()
     assert (kinds == 1).sum() == 2
 
 
+def test_two_pedestrians_a_metre_apart_decode_to_two():
+    """Pedestrians walking a metre apart lie in adjacent cells: the weaker one's score is not a
+    3x3 local maximum, and decoding keeps it all the same (every pedestrian cell above
+    ``pedestrian_threshold``); a neighbour below the threshold adds nothing."""
+    config = perception_config("left_turn")
+    objects = np.zeros((1, config.rows, 5), np.float32)
+    objects[..., 4] = -1.0
+    places = [(5.0, 3.0), (6.0, 3.0), (-8.0, 4.0)]  # [m]: two a metre apart, one alone
+    for n, (x, y) in enumerate(places):
+        objects[0, n] = [x / config.position_scale, y / config.position_scale, 0.1, 0.0, 1.0]
+    target = targets(objects, np.zeros((1, 2), np.float32), config)
+    cells = [(row, col) for _, row, col in target["index"]]
+    assert len(set(cells)) == 3 and abs(cells[0][1] - cells[1][1]) == 1, "adjacent cells"
+    heatmap = torch.full((1, 2, *config.grid), -10.0)
+    regression = torch.zeros((1, 4, *config.grid))
+    for (row, col), score, offset, v in zip(
+        cells, (3.0, 1.0, 3.0), target["offset"], target["velocity"], strict=True
+    ):
+        heatmap[0, 1, row, col] = score
+        heatmap[0, 1, row + 1, col] = -0.5  # a neighbour at 0.38: under the threshold
+        regression[0, :2, row, col] = torch.from_numpy(offset)
+        regression[0, 2:, row, col] = torch.from_numpy(v)
+    rows = decode(heatmap, regression, torch.zeros((1, 2)), config)[0].numpy()
+    found = rows[rows[:, 4] == 1]
+    assert len(found) == 3
+    assert len(match(objects[0, :3] * 40.0, found * 40.0, 0.01)) == 3
+
+
 def test_loading_a_perception_model_leaves_the_callers_random_draws(overtake_perception):
     """A stage that loads (or bundles) a perception model before it draws its networks' weights
     draws the same weights as without it: a run's seed means the same with either perception."""
