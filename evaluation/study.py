@@ -88,10 +88,10 @@ class Profile:
     fine-tuning, the probe): exact (the simulator's list) or learned (the study's perception
     model on the camera's frames)."""
     camera_runs: bool = False
-    """Also fine-tune every RL run from the camera (``--perception=learned``, from the same
-    start), in ``<method>-camera-s<seed>``, tested from the camera: a row of its own beside the
-    list-trained run's test from the camera (RL on the detector's rows learns to drive with its
-    errors; cloning on them did not, docs/experiments.md 2026-12-24)."""
+    """Also train the camera's path (``--perception=learned``): every behaviour-cloning
+    baseline and start cloned on the detector's rows (``<bc>-camera``), every RL run fine-tuned
+    from the camera from such a clone (``<method>-camera-s<seed>``), each tested from the
+    camera: rows of their own beside the list-trained policies' tests from the camera."""
     tests: tuple[str, ...] = ("exact",)
     """The perceptions every policy is tested under (the protocol's blind spot): exact, and
     learned (the perception model, in ``<run>/test-learned/``). Learned in either brings the
@@ -108,9 +108,9 @@ class Profile:
         return "learned" in (self.perception, *self.tests) or self.camera_runs
 
     @property
-    def finetune_perceptions(self) -> tuple[str, ...]:
-        """The perceptions each RL run is fine-tuned under: the profile's, and learned with
-        ``camera_runs``."""
+    def train_perceptions(self) -> tuple[str, ...]:
+        """The perceptions the study trains under: the profile's, and learned with
+        ``camera_runs`` (the camera's path)."""
         extra = ("learned",) if self.camera_runs and self.perception != "learned" else ()
         return (self.perception, *extra)
 
@@ -285,35 +285,45 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
         bc_needed = set(profile.baselines) | {
             METHODS[m].init for m in methods if METHODS[m].pretrained
         }
-        trials += [
-            _bc_trial(profile, scenario, name, root, demos, record.name, device)
-            for name in sorted(bc_needed)
-        ]
-        tested = [
-            (f"{scenario}/{name}", root / scenario / name, None, profile.tests)
-            for name in profile.baselines
-        ]
-        for method in methods:
-            bc = METHODS[method].init  # a tested start: its trial name and folder
-            start = (f"{scenario}/{bc}", root / scenario / bc) if bc in profile.baselines else None
-            for seed in profile.seeds:
-                trial = _rl_trial(profile, scenario, method, seed, root, datasets, device)
-                trials.append(trial)
-                tested.append((trial.name, trial.folder, start, profile.tests))
-                if METHODS[method].guidance and profile.probes(scenario):
-                    trials.append(_probe_trial(profile, scenario, trial, device))
-                for perception in profile.finetune_perceptions[1:]:  # from the camera
-                    trial = _rl_trial(
-                        profile, scenario, method, seed, root, datasets, device, perception
-                    )
-                    trials.append(trial)
-                    tested.append((trial.name, trial.folder, None, (perception,)))
-        trials += [
-            trial
-            for name, folder, start, tests in tested
-            for trial in _test_trials(profile, name, folder, device, start, tests)
-        ]
+        for path, perception in enumerate(profile.train_perceptions):
+            trials += _path_trials(
+                profile, scenario, methods, sorted(bc_needed), perception, path == 0,
+                root, datasets, record.name, device,
+            )  # fmt: skip
     return trials
+
+
+def _path_trials(
+    profile, scenario, methods, bc_needed, perception, main, root, datasets, record_name, device
+) -> list[Trial]:
+    """One scenario's clones, RL runs and tests trained under ``perception``: the profile's
+    path (``main``: tested under the profile's tests, guided runs probed) or the camera's
+    (tested from the camera)."""
+    demos = datasets / f"{scenario}-demos"
+    trials = [
+        _bc_trial(profile, scenario, name, root, demos, record_name, device, perception)
+        for name in bc_needed
+    ]
+    tests = profile.tests if main else (perception,)
+    tested = []
+    for name in profile.baselines:
+        row = row_of(name, perception)
+        tested.append((f"{scenario}/{row}", root / scenario / row, None, tests))
+    for method in methods:
+        bc = row_of(METHODS[method].init or "", perception)  # a tested start: name and folder
+        tested_start = METHODS[method].init in profile.baselines
+        start = (f"{scenario}/{bc}", root / scenario / bc) if tested_start else None
+        for seed in profile.seeds:
+            trial = _rl_trial(profile, scenario, method, seed, root, datasets, device, perception)
+            trials.append(trial)
+            tested.append((trial.name, trial.folder, start, tests))
+            if main and METHODS[method].guidance and profile.probes(scenario):
+                trials.append(_probe_trial(profile, scenario, trial, device))
+    return trials + [
+        trial
+        for name, folder, start, tests in tested
+        for trial in _test_trials(profile, name, folder, device, start, tests)
+    ]
 
 
 def _record_trial(profile: Profile, scenario: str, root: Path, demos: Path) -> Trial:
@@ -364,8 +374,12 @@ def _perception_args(
     return args, [f"{scenario}/perception"]
 
 
-def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Trial:
-    folder = root / scenario / name
+def _bc_trial(profile, scenario, name, root, demos, record_name, device, perception=None) -> Trial:
+    """A behaviour-cloning baseline or start, on the rows of ``perception`` (default - the
+    profile's): one cloned on the detector's rows is ``<name>-camera``."""
+    perception = perception or profile.perception
+    row = row_of(name, perception)
+    folder = root / scenario / row
     command = PYTHON + [
         "pipeline.pretrain",
         f"--dataset={demos}",
@@ -378,9 +392,9 @@ def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Tria
     ]
     if profile.bc_steps is not None:
         command.append(f"--steps={profile.bc_steps}")
-    args, needs = _perception_args(profile, scenario, root)
+    args, needs = _perception_args(profile, scenario, root, perception)
     return Trial(
-        f"{scenario}/{name}",
+        f"{scenario}/{row}",
         folder,
         command + args,
         needs=[record_name, *needs],
@@ -389,8 +403,9 @@ def _bc_trial(profile, scenario, name, root, demos, record_name, device) -> Tria
 
 
 def _rl_trial(profile, scenario, method, seed, root, datasets, device, perception=None) -> Trial:
-    """A fine-tuning run, under ``perception`` (default - the profile's): one trained from the
-    camera is the ``<method>-camera`` row (``report.row_of``)."""
+    """A fine-tuning run, under ``perception`` (default - the profile's), from the clone of the
+    same perception: one trained from the camera is the ``<method>-camera`` row
+    (``report.row_of``)."""
     perception = perception or profile.perception
     run = f"{row_of(method, perception)}-s{seed}"
     folder = root / scenario / run
@@ -413,8 +428,8 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device, perceptio
     args, perception_needs = _perception_args(profile, scenario, root, perception)
     command += args
     needs = [f"{scenario}/record", *perception_needs]
-    start = METHODS[method].init
-    if start is not None:
+    if METHODS[method].init is not None:  # the clone of the same path
+        start = row_of(METHODS[method].init, perception)
         command.append(f"--init={root / scenario / start}")
         needs.append(f"{scenario}/{start}")
     name = f"{scenario}/{run}"
