@@ -206,7 +206,7 @@ def decode(
     regression: torch.Tensor,
     ego_velocity: torch.Tensor,
     config: PerceptionConfig,
-    candidates: int = 64,
+    candidates: int = 32,
 ) -> torch.Tensor:
     """The model's outputs -> object rows ``(B, rows, 5)``: per kind, the cells that may hold a
     centre (the car heatmap's 3x3 local maxima, every pedestrian cell) whose score passes the
