@@ -314,8 +314,15 @@ def table_ii(runs: list[Run], blind_spot: str = TEST_BLIND_SPOT, protocol: str =
 
 
 def _ordered(methods) -> list[str]:
-    known = [m for m in TABLE_ROWS if m in methods]
-    return known + sorted(set(methods) - set(known))
+    """Rows in Table II's order, the camera-trained ones (:data:`CAMERA`) after the list's."""
+    return sorted(set(methods), key=_row_rank)
+
+
+def _row_rank(row: str) -> tuple[bool, int, str]:
+    camera = row.endswith(CAMERA)
+    method = row[: -len(CAMERA)] if camera else row
+    rank = TABLE_ROWS.index(method) if method in TABLE_ROWS else len(TABLE_ROWS)
+    return camera, rank, method
 
 
 def _interval(metric: dict) -> str:
@@ -445,8 +452,7 @@ def tests_markdown(
     explains."""
     lines = ["| Method | scenario | seed | test episodes | Succ. (%) | Coll. (%) | Off route (%) "
              "| held-out var. expl. |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    rank = {m: k for k, m in enumerate(TABLE_ROWS)}
-    for run in sorted(runs, key=lambda r: (r.scenario, rank.get(r.method, 99), r.seed)):
+    for run in sorted(runs, key=lambda r: (r.scenario, _row_rank(r.method), r.seed)):
         for test in run.tests:
             if blind_spot_of(test) != blind_spot or protocol_of(test) != protocol:
                 continue
@@ -855,8 +861,7 @@ def report(config: ReportConfig) -> Path:
         "| Method | scenario | seed | episodes | guide | final episodes: return | success |",
         "|---|---|---|---|---|---|---|",
     ]
-    rank = {m: k for k, m in enumerate(TABLE_ROWS)}
-    for run in sorted(runs, key=lambda r: (r.scenario, rank.get(r.method, 99), r.method, r.seed)):
+    for run in sorted(runs, key=lambda r: (r.scenario, _row_rank(r.method), r.seed)):
         if run.episodes:
             labels = "; labels every step" if run.labels_every_step else ""
             labels += "; takes over only in danger" if run.danger_only else ""
