@@ -89,9 +89,10 @@ class Profile:
     model on the camera's frames)."""
     camera_runs: bool = False
     """Also train the camera's path (``--perception=learned``): every behaviour-cloning
-    baseline and start cloned on the detector's rows (``<bc>-camera``), every RL run fine-tuned
-    from the camera from such a clone (``<method>-camera-s<seed>``), each tested from the
-    camera: rows of their own beside the list-trained policies' tests from the camera."""
+    baseline cloned on the detector's rows (``<bc>-camera``), every RL run fine-tuned from the
+    camera (``<method>-camera-s<seed>``, from the profile's clone as its list-trained run), each
+    tested from the camera: rows of their own beside the list-trained policies' tests from the
+    camera."""
     tests: tuple[str, ...] = ("exact",)
     """The perceptions every policy is tested under (the protocol's blind spot): exact, and
     learned (the perception model, in ``<run>/test-learned/``). Learned in either brings the
@@ -297,12 +298,13 @@ def _path_trials(
     profile, scenario, methods, bc_needed, perception, main, root, datasets, record_name, device
 ) -> list[Trial]:
     """One scenario's clones, RL runs and tests trained under ``perception``: the profile's
-    path (``main``: tested under the profile's tests, guided runs probed) or the camera's
-    (tested from the camera)."""
+    path (``main``: its clones are the RL runs' starts, it is tested under the profile's tests,
+    its guided runs are probed) or the camera's (the baselines cloned on the detector's rows,
+    RL fine-tuned from the camera from the profile's clones, tested from the camera)."""
     demos = datasets / f"{scenario}-demos"
     trials = [
         _bc_trial(profile, scenario, name, root, demos, record_name, device, perception)
-        for name in bc_needed
+        for name in (bc_needed if main else sorted(profile.baselines))
     ]
     tests = profile.tests if main else (perception,)
     tested = []
@@ -310,8 +312,8 @@ def _path_trials(
         row = row_of(name, perception)
         tested.append((f"{scenario}/{row}", root / scenario / row, None, tests))
     for method in methods:
-        bc = row_of(METHODS[method].init or "", perception)  # a tested start: name and folder
-        tested_start = METHODS[method].init in profile.baselines
+        bc = METHODS[method].init  # a tested start: its trial name and folder
+        tested_start = main and bc in profile.baselines
         start = (f"{scenario}/{bc}", root / scenario / bc) if tested_start else None
         for seed in profile.seeds:
             trial = _rl_trial(profile, scenario, method, seed, root, datasets, device, perception)
@@ -403,9 +405,10 @@ def _bc_trial(profile, scenario, name, root, demos, record_name, device, percept
 
 
 def _rl_trial(profile, scenario, method, seed, root, datasets, device, perception=None) -> Trial:
-    """A fine-tuning run, under ``perception`` (default - the profile's), from the clone of the
-    same perception: one trained from the camera is the ``<method>-camera`` row
-    (``report.row_of``)."""
+    """A fine-tuning run, under ``perception`` (default - the profile's), from the profile's
+    clone: one trained from the camera is the ``<method>-camera`` row (``report.row_of``). On
+    the left turn PTA-RLHG fine-tuned from the camera from the list's clone drove 65.3%, from
+    the clone of the detector's rows 46.0% (docs/experiments.md, 2026-12-24's second entry)."""
     perception = perception or profile.perception
     run = f"{row_of(method, perception)}-s{seed}"
     folder = root / scenario / run
@@ -428,8 +431,8 @@ def _rl_trial(profile, scenario, method, seed, root, datasets, device, perceptio
     args, perception_needs = _perception_args(profile, scenario, root, perception)
     command += args
     needs = [f"{scenario}/record", *perception_needs]
-    if METHODS[method].init is not None:  # the clone of the same path
-        start = row_of(METHODS[method].init, perception)
+    if METHODS[method].init is not None:  # the profile's clone, whatever the run's perception
+        start = row_of(METHODS[method].init, profile.perception)
         command.append(f"--init={root / scenario / start}")
         needs.append(f"{scenario}/{start}")
     name = f"{scenario}/{run}"

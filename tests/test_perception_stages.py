@@ -144,13 +144,13 @@ def test_the_demo_plans_the_perception_stage_and_tests_under_both(tmp_path):
     for name in ("overtake/tebc", "overtake/pta-rlhg-s0"):
         assert "--perception=exact" in trials[f"{name}/test"].command
         assert "--perception=learned" in trials[f"{name}/test-learned"].command
-    # the camera's path: a clone of the detector's rows, fine-tuned from the camera
+    # the camera's path: a clone of the detector's rows; RL fine-tuned from the camera
     for name in ("overtake/tebc-camera", "overtake/pta-rlhg-camera-s0"):
         assert "--perception=learned" in trials[name].command and model in trials[name].command
         tests = [t for t in trials if t.startswith(f"{name}/")]
         assert tests == [f"{name}/test-learned"], "tested from the camera only"
     camera = trials["overtake/pta-rlhg-camera-s0"]
-    assert f"--init={tmp_path / 'runs' / 'overtake' / 'tebc-camera'}" in camera.command
-    assert "overtake/tebc-camera" in camera.needs
+    assert f"--init={tmp_path / 'runs' / 'overtake' / 'tebc'}" in camera.command
+    assert "overtake/tebc" in camera.needs, "fine-tuned from the camera from the list's clone"
     quick = {t.name for t in plan(PROFILES["quick"], tmp_path / "q", tmp_path / "qd")}
     assert not any(name.endswith("perception") or "learned" in name for name in quick)
