@@ -176,7 +176,8 @@ class StudyConfig:
     """The perceptions every policy is tested under, of exact and learned (default - the
     profile's)."""
     camera_runs: bool | None = None
-    """Also fine-tune every RL run from the camera (default - the profile's; demo: true)."""
+    """Also train the camera's path, the baselines cloned on the detector's rows and every RL
+    run fine-tuned from the camera (default - the profile's, true in demo)."""
     cpus: int | None = None
     """CPUs of the local Ray (default - all); ignored when RAY_ADDRESS names a cluster."""
     device: str = "auto"
