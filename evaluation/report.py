@@ -129,13 +129,18 @@ def row_of(method: str, perception: str | None) -> str:
     return method + CAMERA if perception == "learned" else method
 
 
+def method_of(row: str) -> tuple[str, bool]:
+    """A row's method, and whether it trained from the camera (:func:`row_of` undone)."""
+    camera = row.endswith(CAMERA)
+    return (row[: -len(CAMERA)] if camera else row), camera
+
+
 def display_name(row: str) -> str:
     """A row's name in tables and figures: the paper's name of its method, and where it trained
     from the camera, ``(trained from the camera)``."""
-    if row.endswith(CAMERA):
-        method = row[: -len(CAMERA)]
-        return f"{PAPER_NAMES.get(method, method)} (trained from the camera)"
-    return PAPER_NAMES.get(row, row)
+    method, camera = method_of(row)
+    name = PAPER_NAMES.get(method, method)
+    return f"{name} (trained from the camera)" if camera else name
 
 
 def discover(root: Path) -> list[Run]:
@@ -319,8 +324,7 @@ def _ordered(methods) -> list[str]:
 
 
 def _row_rank(row: str) -> tuple[bool, int, str]:
-    camera = row.endswith(CAMERA)
-    method = row[: -len(CAMERA)] if camera else row
+    method, camera = method_of(row)
     rank = TABLE_ROWS.index(method) if method in TABLE_ROWS else len(TABLE_ROWS)
     return camera, rank, method
 

@@ -132,8 +132,9 @@ scenario's recipe has it: the paper's on both scenarios, the ``dagger`` referenc
 the paper) on the left turn only. ``demo``: the end-to-end pipeline on Overtake
 (``make demo``; ``make demo SCENARIO=left_turn`` on the left turn), PTA-RLHG and TEBC only, one
 fine-tuning seed, tested on the 150 episodes of three evaluation seeds, from the simulator's
-object list and from the camera through the perception stage's model, and PTA-RLHG fine-tuned
-from the camera besides (``camera_runs``)."""
+object list and from the camera through the perception stage's model, and the camera's path
+besides (``camera_runs``: TEBC cloned on the detector's rows, PTA-RLHG fine-tuned from the
+camera)."""
 
 
 @dataclass
@@ -290,19 +291,19 @@ def plan(profile: Profile, root: Path, datasets: Path, device: str = "auto") -> 
         for path, perception in enumerate(profile.train_perceptions):
             trials += _path_trials(
                 profile, scenario, methods, sorted(bc_needed), perception, path == 0,
-                root, datasets, record.name, device,
+                root, datasets, demos, record.name, device,
             )  # fmt: skip
     return trials
 
 
 def _path_trials(
-    profile, scenario, methods, bc_needed, perception, main, root, datasets, record_name, device
-) -> list[Trial]:
+    profile, scenario, methods, bc_needed, perception, main, root, datasets, demos, record_name,
+    device,
+) -> list[Trial]:  # fmt: skip
     """One scenario's clones, RL runs and tests trained under ``perception``: the profile's
     path (``main``: its clones are the RL runs' starts, it is tested under the profile's tests,
     its guided runs are probed) or the camera's (the baselines cloned on the detector's rows,
     RL fine-tuned from the camera from the profile's clones, tested from the camera)."""
-    demos = datasets / f"{scenario}-demos"
     trials = [
         _bc_trial(profile, scenario, name, root, demos, record_name, device, perception)
         for name in (bc_needed if main else sorted(profile.baselines))

@@ -24,8 +24,8 @@ for a CPU:
   of pedestrians it keeps every cell above ``pedestrian_threshold`` (no local-maximum test: two
   pedestrians walking a metre apart lie in adjacent cells, and one's peak hid the other's); it
   merges detections of a kind within ``MERGE_RADIUS_M`` and gives the nearest in the
-  ``(rows, 5)`` layout of
-  ``observation["objects"]``; ``Tracker`` then smooths the velocities over an episode.
+  ``(rows, 5)`` layout of ``observation["objects"]``; ``Tracker`` then smooths the velocities
+  over an episode.
 
 A road user whose centre lies outside the frame (a car half in view) is assigned the border cell
 nearest its centre, with an offset beyond the cell. Policies know no simulator: the camera's
